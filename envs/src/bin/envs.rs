@@ -1,0 +1,232 @@
+//! `envs`: list, inspect, trace and benchmark the environments from the command line.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use envs::{Env, PhysicalState, Space, VecEnv};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use std::io::{BufRead, BufWriter, Write};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "envs", about = "Inspect, trace and benchmark the rlx-rs environments")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List every environment with its short name.
+    List,
+    /// Show an environment's spaces, time limit and info values.
+    Info { name: String },
+    /// Reset with a seed, then print one JSON line for the start and one per step.
+    Trace {
+        name: String,
+        #[arg(long)]
+        seed: u64,
+        /// Physical state to start from: {"state": [...]} (classic control) or {"qpos": [...], "qvel": [...]}.
+        #[arg(long)]
+        init_state: Option<String>,
+        /// File of JSON lines, one action array per line.
+        #[arg(long, conflicts_with = "random_actions", required_unless_present = "random_actions")]
+        actions: Option<PathBuf>,
+        /// Take this many uniformly random actions (drawn from a generator seeded with --seed).
+        #[arg(long)]
+        random_actions: Option<usize>,
+    },
+    /// Measure env steps per second with random actions.
+    Bench {
+        name: String,
+        #[arg(long, default_value_t = 1_000_000)]
+        steps: u64,
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        nr_envs: u64,
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        env_threads: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn main() {
+    if let Err(error) = run(Cli::parse()) {
+        eprintln!("error: {error:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::List => {
+            println!("{:<28} {:<26} family", "id", "short name");
+            for r in envs::registered() {
+                println!("{:<28} {:<26} {}", r.id, r.short_name, r.family);
+            }
+            Ok(())
+        }
+        Command::Info { name } => {
+            let env = envs::make(&name)?;
+            println!("{}", serde_json::to_string_pretty(env.spec())?);
+            Ok(())
+        }
+        Command::Trace {
+            name,
+            seed,
+            init_state,
+            actions,
+            random_actions,
+        } => trace(&name, seed, init_state.as_deref(), actions, random_actions),
+        Command::Bench {
+            name,
+            steps,
+            nr_envs,
+            env_threads,
+            seed,
+        } => bench(&name, steps, nr_envs as usize, env_threads as usize, seed),
+    }
+}
+
+/// Where a trace's actions come from.
+enum Actions {
+    Lines(Vec<Vec<f32>>),
+    Random { count: usize, rng: ChaCha8Rng },
+}
+
+fn read_action_lines(path: &PathBuf) -> Result<Vec<Vec<f32>>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut actions = Vec::new();
+    for (number, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let line = line.with_context(|| format!("reading {}", path.display()))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let action: Vec<f32> = serde_json::from_str(&line).with_context(|| {
+            format!(
+                "{} line {}: expected a JSON array of numbers, got `{line}`",
+                path.display(),
+                number + 1
+            )
+        })?;
+        actions.push(action);
+    }
+    Ok(actions)
+}
+
+#[derive(serde::Serialize)]
+struct TraceStart<'a> {
+    observation: &'a [f32],
+}
+
+/// One step of a trace, in the field order the docs give.
+#[derive(serde::Serialize)]
+struct TraceStep<'a> {
+    observation: &'a [f32],
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    info: serde_json::Map<String, serde_json::Value>,
+}
+
+fn trace(
+    name: &str,
+    seed: u64,
+    init_state: Option<&str>,
+    actions: Option<PathBuf>,
+    random_actions: Option<usize>,
+) -> Result<()> {
+    let mut env = envs::make(name)?;
+    let spec = env.spec().clone();
+    let mut actions = match (actions, random_actions) {
+        (Some(path), _) => Actions::Lines(read_action_lines(&path)?),
+        (None, Some(count)) => Actions::Random {
+            count,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        },
+        (None, None) => bail!("give --actions FILE or --random-actions N"),
+    };
+    let mut observation = vec![0.0; spec.observation_space.flat_dim()];
+    let mut info = vec![0.0; spec.info_names.len()];
+    env.reset(Some(seed), &mut observation)?;
+    if let Some(text) = init_state {
+        let value: serde_json::Value =
+            serde_json::from_str(text).context("--init-state is not valid JSON")?;
+        env.set_state(&PhysicalState::from_json(&value)?, &mut observation)?;
+    }
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    writeln!(out, "{}", serde_json::to_string(&TraceStart { observation: &observation })?)?;
+    let mut action = vec![0.0; spec.action_space.flat_dim()];
+    for step_index in 0.. {
+        match &mut actions {
+            Actions::Lines(lines) => match lines.get(step_index) {
+                Some(line) => action.clone_from(line),
+                None => break,
+            },
+            Actions::Random { count, rng } => {
+                if step_index >= *count {
+                    break;
+                }
+                spec.action_space.sample(rng, &mut action);
+            }
+        }
+        let step = env
+            .step(&action, &mut observation, &mut info)
+            .with_context(|| format!("step {}", step_index + 1))?;
+        let line = TraceStep {
+            observation: &observation,
+            reward: step.reward,
+            terminated: step.terminated,
+            truncated: step.truncated,
+            info: spec
+                .info_names
+                .iter()
+                .zip(&info)
+                .map(|(name, value)| (name.clone(), json!(value)))
+                .collect(),
+        };
+        writeln!(out, "{}", serde_json::to_string(&line)?)?;
+        if step.done() {
+            break;
+        }
+    }
+    out.flush()?;
+    Ok(())
+}
+
+fn bench(name: &str, steps: u64, nr_envs: usize, env_threads: usize, seed: u64) -> Result<()> {
+    let mut vec_env = VecEnv::new(name, nr_envs, seed, env_threads)?;
+    let space: Space = vec_env.spec().action_space.clone();
+    // Actions are drawn before timing, so the figure is the env's cost alone.
+    const ACTION_BATCHES: usize = 1024;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let dim = space.flat_dim();
+    let mut actions = vec![0.0; ACTION_BATCHES * nr_envs * dim];
+    for action in actions.chunks_mut(dim) {
+        space.sample(&mut rng, action);
+    }
+    let vector_steps = steps.div_ceil(nr_envs as u64);
+    vec_env.reset()?;
+    let mut episodes = 0;
+    let start = Instant::now();
+    for i in 0..vector_steps as usize {
+        let batch = i % ACTION_BATCHES;
+        let slice = &actions[batch * nr_envs * dim..(batch + 1) * nr_envs * dim];
+        episodes += vec_env.step(slice)?.episodes.len();
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let env_steps = vector_steps * nr_envs as u64;
+    let result = json!({
+        "env": vec_env.spec().id,
+        "nr_envs": nr_envs,
+        "env_threads": env_threads,
+        "env_steps": env_steps,
+        "episodes": episodes,
+        "seconds": seconds,
+        "steps_per_second": env_steps as f64 / seconds,
+    });
+    println!("{result}");
+    Ok(())
+}

@@ -1,0 +1,147 @@
+//! The single-environment API: Gymnasium's `reset`/`step` with `terminated`/`truncated`.
+//!
+//! Environments write observations into caller-owned buffers, so stepping allocates nothing.
+
+use crate::spaces::Space;
+use anyhow::{bail, Result};
+use serde::Serialize;
+
+/// What an environment is: its id, spaces, time limit and the names of its `info` values.
+#[derive(Clone, Debug, Serialize)]
+pub struct EnvSpec {
+    /// Gymnasium id, e.g. `CartPole-v1`.
+    pub id: String,
+    pub observation_space: Space,
+    pub action_space: Space,
+    /// Steps after which an episode is truncated (Gymnasium's `max_episode_steps`), if any.
+    pub max_episode_steps: Option<usize>,
+    /// Gymnasium's `reward_threshold`: the return at which the task counts as solved, if it has one.
+    pub reward_threshold: Option<f64>,
+    /// Names of the per-step `info` values (reward components and diagnostics), in the order `step` writes them.
+    pub info_names: Vec<String>,
+}
+
+/// The outcome of one step, besides the observation and info the step wrote into its buffers.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Step {
+    pub reward: f64,
+    /// The episode reached a terminal state of the MDP: do not bootstrap.
+    pub terminated: bool,
+    /// The episode was cut short (time limit): bootstrap from the final observation.
+    pub truncated: bool,
+}
+
+impl Step {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// A physical state to start from, as `envs trace --init-state` and the conformance fixtures give it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PhysicalState {
+    /// Gymnasium's `env.unwrapped.state` vector (classic control).
+    Vector(Vec<f64>),
+    /// MuJoCo generalised positions and velocities.
+    QposQvel { qpos: Vec<f64>, qvel: Vec<f64> },
+}
+
+impl PhysicalState {
+    /// Parses `{"state": [...]}` or `{"qpos": [...], "qvel": [...]}`.
+    pub fn from_json(value: &serde_json::Value) -> Result<PhysicalState> {
+        let numbers = |key: &str| -> Result<Option<Vec<f64>>> {
+            match value.get(key) {
+                None => Ok(None),
+                Some(v) => match serde_json::from_value::<Vec<f64>>(v.clone()) {
+                    Ok(list) => Ok(Some(list)),
+                    Err(_) => bail!("`{key}` must be an array of numbers, got {v}"),
+                },
+            }
+        };
+        match (numbers("state")?, numbers("qpos")?, numbers("qvel")?) {
+            (Some(state), None, None) => Ok(PhysicalState::Vector(state)),
+            (None, Some(qpos), Some(qvel)) => Ok(PhysicalState::QposQvel { qpos, qvel }),
+            _ => bail!(
+                "an initial state is {{\"state\": [...]}} (classic control) or \
+                 {{\"qpos\": [...], \"qvel\": [...]}} (MuJoCo), got {value}"
+            ),
+        }
+    }
+}
+
+/// One environment. Implementations model the MDP only; [`crate::make`] adds the time limit and action checks.
+pub trait Env: Send {
+    fn spec(&self) -> &EnvSpec;
+
+    /// Starts an episode and writes its first observation. With a seed, the env's random generator is
+    /// re-seeded first (as Gymnasium's `reset(seed=...)`); without, it continues its stream.
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()>;
+
+    /// Applies `action`, writes the next observation and `spec().info_names.len()` info values.
+    fn step(&mut self, action: &[f32], observation: &mut [f32], info: &mut [f64]) -> Result<Step>;
+
+    /// Overwrites the physical state after a reset and writes the matching observation.
+    fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
+        let _ = (state, observation);
+        bail!("env `{}` cannot be set to a given state", self.spec().id)
+    }
+}
+
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn spec(&self) -> &EnvSpec {
+        (**self).spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
+        (**self).reset(seed, observation)
+    }
+    fn step(&mut self, action: &[f32], observation: &mut [f32], info: &mut [f64]) -> Result<Step> {
+        (**self).step(action, observation, info)
+    }
+    fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
+        (**self).set_state(state, observation)
+    }
+}
+
+/// What Gymnasium's `make` wraps around every env: the time limit, and a check that each action belongs to
+/// the action space (a NaN from a diverged policy is an error here, not a silent garbage step).
+pub struct TimeLimit<E> {
+    inner: E,
+    elapsed_steps: usize,
+}
+
+impl<E: Env> TimeLimit<E> {
+    pub fn new(inner: E) -> Self {
+        TimeLimit {
+            inner,
+            elapsed_steps: 0,
+        }
+    }
+}
+
+impl<E: Env> Env for TimeLimit<E> {
+    fn spec(&self) -> &EnvSpec {
+        self.inner.spec()
+    }
+
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
+        self.elapsed_steps = 0;
+        self.inner.reset(seed, observation)
+    }
+
+    fn step(&mut self, action: &[f32], observation: &mut [f32], info: &mut [f64]) -> Result<Step> {
+        if let Err(problem) = self.inner.spec().action_space.check(action) {
+            bail!("invalid action for env `{}`: {problem}", self.spec().id);
+        }
+        let mut step = self.inner.step(action, observation, info)?;
+        self.elapsed_steps += 1;
+        if let Some(limit) = self.inner.spec().max_episode_steps {
+            // Gymnasium reports truncated also when the limit coincides with termination.
+            step.truncated |= self.elapsed_steps >= limit;
+        }
+        Ok(step)
+    }
+
+    fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
+        self.inner.set_state(state, observation)
+    }
+}

@@ -1,0 +1,20 @@
+//! `envs`: everything the rlx-rs algorithm crates share that is not algorithm logic.
+//!
+//! - [`spaces`]: `Box` and `Discrete` spaces; observations and actions are `f32` slices.
+//! - [`env`]: the single-environment trait with Gymnasium's `terminated`/`truncated` semantics.
+//! - [`vector`]: N copies with auto-reset, true final observations and episode statistics.
+//! - [`registry`]: [`make`] by Gymnasium id or short name, and the algorithm/env compatibility check.
+//! - [`classic`]: CartPole, Pendulum, MountainCar (both), Acrobot, exactly as Gymnasium 1.x.
+//! - [`logging`]: the run folder, `progress.csv`, TensorBoard event files and console output.
+
+pub mod classic;
+pub mod env;
+pub mod logging;
+pub mod registry;
+pub mod spaces;
+pub mod vector;
+
+pub use env::{Env, EnvSpec, PhysicalState, Step, TimeLimit};
+pub use registry::{lookup, make, registered, require_action_space};
+pub use spaces::{Space, SpaceKind};
+pub use vector::{EnvArgs, EpisodeEnd, VecEnv, VecStep};

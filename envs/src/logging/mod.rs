@@ -1,0 +1,227 @@
+//! Experiment logging shared by every algorithm crate.
+//!
+//! A training run lives in `runs/<project-name>/<exp-name>/<run-name>/` and holds `config.json` (every
+//! hyperparameter and the command line), `progress.csv` (one row per log step), a TensorBoard event file
+//! (with `--track-tb`) and `models/`. Metric tags follow RL-X (`rollout/episode_return`, `time/sps`, ...).
+//!
+//! ```no_run
+//! # fn main() -> anyhow::Result<()> {
+//! # let (run_args, config, total_timesteps) = (envs::logging::RunArgs::default(), (), 1000);
+//! let mut logger = envs::logging::Logger::create(&run_args, &config, total_timesteps)?;
+//! logger.add("loss/q_loss", 0.25); // any number of times per log step: the mean is logged
+//! logger.write(1000)?; // console, progress.csv and TensorBoard, keyed by the env step
+//! # Ok(()) }
+//! ```
+
+mod console;
+mod csv;
+mod tensorboard;
+
+pub use console::{box_table, log_line, timestamp};
+pub use csv::CsvLog;
+pub use tensorboard::EventWriter;
+
+use crate::vector::EpisodeEnd;
+use anyhow::{Context, Result};
+use serde::Serialize;
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// How many finished episodes the "recent return" of the progress line averages, as SB3 and RL-X do.
+const RECENT_EPISODES: usize = 100;
+
+fn default_run_name() -> String {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+        .to_string()
+}
+
+/// Where a run is logged and what it tracks (`#[command(flatten)]` it into an algorithm's config).
+#[derive(clap::Args, Clone, Debug, Serialize)]
+pub struct RunArgs {
+    /// Project folder under `runs/`.
+    #[arg(long, default_value = "placeholder")]
+    pub project_name: String,
+    /// Experiment folder under the project.
+    #[arg(long, default_value = "placeholder")]
+    pub exp_name: String,
+    /// Run folder under the experiment (default: the start time in Unix seconds).
+    #[arg(long, default_value_t = default_run_name())]
+    pub run_name: String,
+    /// Print RL-X's table of all metrics at each log step (otherwise one progress line).
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub track_console: bool,
+    /// Write a TensorBoard event file into the run folder.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub track_tb: bool,
+    /// Folder that holds all runs.
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+}
+
+impl Default for RunArgs {
+    fn default() -> Self {
+        RunArgs {
+            project_name: "placeholder".into(),
+            exp_name: "placeholder".into(),
+            run_name: default_run_name(),
+            track_console: false,
+            track_tb: false,
+            runs_dir: "runs".into(),
+        }
+    }
+}
+
+impl RunArgs {
+    /// `runs/<project-name>/<exp-name>/<run-name>`.
+    pub fn run_dir(&self) -> PathBuf {
+        self.runs_dir
+            .join(&self.project_name)
+            .join(&self.exp_name)
+            .join(&self.run_name)
+    }
+}
+
+/// Writes metrics to the console, `progress.csv` and TensorBoard, keyed by the global env step.
+pub struct Logger {
+    run_dir: PathBuf,
+    track_console: bool,
+    csv: CsvLog,
+    tensorboard: Option<EventWriter>,
+    /// Sum and count of each metric added since the last write.
+    pending: BTreeMap<String, (f64, u64)>,
+    recent_returns: VecDeque<f64>,
+    nr_episodes: u64,
+    total_timesteps: u64,
+    started: Instant,
+    last_write: (Instant, u64),
+}
+
+impl Logger {
+    /// Creates the run folder with `config.json` (`config` plus the command line), `progress.csv`,
+    /// `models/` and, with `--track-tb`, the event file.
+    pub fn create(run: &RunArgs, config: &impl Serialize, total_timesteps: u64) -> Result<Logger> {
+        let run_dir = run.run_dir();
+        let models = run_dir.join("models");
+        std::fs::create_dir_all(&models)
+            .with_context(|| format!("creating run folder {}", models.display()))?;
+        let config_json = serde_json::json!({
+            "command_line": std::env::args().collect::<Vec<_>>(),
+            "config": config,
+        });
+        let config_path = run_dir.join("config.json");
+        std::fs::write(&config_path, serde_json::to_string_pretty(&config_json)? + "\n")
+            .with_context(|| format!("writing {}", config_path.display()))?;
+        let csv = CsvLog::create(&run_dir.join("progress.csv"))?;
+        let tensorboard = if run.track_tb {
+            Some(EventWriter::create(&run_dir)?)
+        } else {
+            None
+        };
+        log_line(&format!("logging to {}", run_dir.display()));
+        let now = Instant::now();
+        Ok(Logger {
+            run_dir,
+            track_console: run.track_console,
+            csv,
+            tensorboard,
+            pending: BTreeMap::new(),
+            recent_returns: VecDeque::with_capacity(RECENT_EPISODES),
+            nr_episodes: 0,
+            total_timesteps,
+            started: now,
+            last_write: (now, 0),
+        })
+    }
+
+    pub fn run_dir(&self) -> &std::path::Path {
+        &self.run_dir
+    }
+
+    /// Adds one value of a metric; the logged value is the mean of those added since the last write.
+    pub fn add(&mut self, tag: &str, value: f64) {
+        match self.pending.get_mut(tag) {
+            Some((sum, count)) => {
+                *sum += value;
+                *count += 1;
+            }
+            None => {
+                self.pending.insert(tag.to_string(), (value, 1));
+            }
+        }
+    }
+
+    /// Adds finished training episodes as `rollout/episode_return` and `rollout/episode_length`.
+    pub fn add_episodes(&mut self, episodes: &[EpisodeEnd]) {
+        for episode in episodes {
+            self.add("rollout/episode_return", episode.episode_return);
+            self.add("rollout/episode_length", episode.episode_length as f64);
+            if self.recent_returns.len() == RECENT_EPISODES {
+                self.recent_returns.pop_front();
+            }
+            self.recent_returns.push_back(episode.episode_return);
+            self.nr_episodes += 1;
+        }
+    }
+
+    /// Mean return of the last 100 training episodes, once there is one.
+    pub fn recent_return(&self) -> Option<f64> {
+        (!self.recent_returns.is_empty())
+            .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
+    }
+
+    /// Writes the metrics added since the last write, plus `steps/nr_env_steps`, `steps/nr_episodes` and
+    /// `time/sps`, at env step `global_step`.
+    pub fn write(&mut self, global_step: u64) -> Result<()> {
+        let now = Instant::now();
+        let (last_time, last_step) = self.last_write;
+        let seconds = now.duration_since(last_time).as_secs_f64();
+        let sps = if seconds > 0.0 {
+            global_step.saturating_sub(last_step) as f64 / seconds
+        } else {
+            0.0
+        };
+        let mut metrics: BTreeMap<String, f64> = std::mem::take(&mut self.pending)
+            .into_iter()
+            .map(|(tag, (sum, count))| (tag, sum / count as f64))
+            .collect();
+        metrics.insert("steps/nr_env_steps".into(), global_step as f64);
+        metrics.insert("steps/nr_episodes".into(), self.nr_episodes as f64);
+        metrics.insert("time/sps".into(), sps.round());
+
+        if self.track_console {
+            println!("{}", box_table(&metrics));
+        } else {
+            log_line(&self.progress_line(global_step, sps));
+        }
+        self.csv.write_row(global_step, &metrics)?;
+        if let Some(tensorboard) = &mut self.tensorboard {
+            tensorboard.write_scalars(global_step, metrics.iter().map(|(t, v)| (t.as_str(), *v)))?;
+            tensorboard.flush()?;
+        }
+        self.last_write = (now, global_step);
+        Ok(())
+    }
+
+    /// `step 30000/1000000 (3.0%) | 1234 steps/s | return 123.4 (last 100) | elapsed 0:00:24 | ETA 0:13:05`.
+    fn progress_line(&self, global_step: u64, sps: f64) -> String {
+        let elapsed = self.started.elapsed();
+        let remaining = self.total_timesteps.saturating_sub(global_step);
+        let average_sps = global_step as f64 / elapsed.as_secs_f64().max(1e-9);
+        let eta = (average_sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / average_sps));
+        let done = 100.0 * global_step as f64 / self.total_timesteps.max(1) as f64;
+        let recent = match self.recent_return() {
+            Some(r) => format!("return {r:.2} (last {})", self.recent_returns.len()),
+            None => "return - (no episode finished yet)".into(),
+        };
+        format!(
+            "step {global_step}/{} ({done:.1}%) | {sps:.0} steps/s | {recent} | elapsed {} | ETA {}",
+            self.total_timesteps,
+            console::clock(Some(elapsed)),
+            console::clock(eta)
+        )
+    }
+}

@@ -1,0 +1,141 @@
+//! Names of the environments `envs` provides, and the checks an algorithm makes on them.
+
+use crate::classic;
+use crate::env::{Env, EnvSpec, TimeLimit};
+use crate::spaces::SpaceKind;
+use anyhow::{bail, Result};
+
+/// One environment `envs` can make.
+pub struct Registration {
+    /// Gymnasium id, e.g. `CartPole-v1`.
+    pub id: &'static str,
+    /// Short name, e.g. `cartpole`.
+    pub short_name: &'static str,
+    /// Family shown by `envs list`, e.g. `classic control`.
+    pub family: &'static str,
+    new: fn() -> Box<dyn Env>,
+}
+
+fn boxed<E: Env + Default + 'static>() -> Box<dyn Env> {
+    Box::new(E::default())
+}
+
+static REGISTRY: &[Registration] = &[
+    Registration {
+        id: "CartPole-v1",
+        short_name: "cartpole",
+        family: "classic control",
+        new: boxed::<classic::CartPole>,
+    },
+    Registration {
+        id: "Pendulum-v1",
+        short_name: "pendulum",
+        family: "classic control",
+        new: boxed::<classic::Pendulum>,
+    },
+    Registration {
+        id: "MountainCar-v0",
+        short_name: "mountain-car",
+        family: "classic control",
+        new: boxed::<classic::MountainCar>,
+    },
+    Registration {
+        id: "MountainCarContinuous-v0",
+        short_name: "mountain-car-continuous",
+        family: "classic control",
+        new: boxed::<classic::MountainCarContinuous>,
+    },
+    Registration {
+        id: "Acrobot-v1",
+        short_name: "acrobot",
+        family: "classic control",
+        new: boxed::<classic::Acrobot>,
+    },
+];
+
+/// Every environment `envs` can make, in `envs list` order.
+pub fn registered() -> &'static [Registration] {
+    REGISTRY
+}
+
+/// Names compare without case, `-` or `_`: `CartPole-v1`, `cartpole_v1` and `CARTPOLE-V1` are one name.
+fn normalized(name: &str) -> String {
+    name.chars()
+        .filter(|c| *c != '-' && *c != '_')
+        .flat_map(char::to_lowercase)
+        .collect()
+}
+
+/// Finds an environment by Gymnasium id or short name.
+pub fn lookup(name: &str) -> Result<&'static Registration> {
+    let wanted = normalized(name);
+    if let Some(found) = REGISTRY
+        .iter()
+        .find(|r| normalized(r.id) == wanted || normalized(r.short_name) == wanted)
+    {
+        return Ok(found);
+    }
+    let known: Vec<String> = REGISTRY
+        .iter()
+        .map(|r| format!("{} ({})", r.short_name, r.id))
+        .collect();
+    bail!("unknown env `{name}`; known envs: {}", known.join(", "))
+}
+
+/// Makes an environment by Gymnasium id or short name, with its time limit and action check, as
+/// Gymnasium's `gymnasium.make` does.
+pub fn make(name: &str) -> Result<Box<dyn Env>> {
+    let registration = lookup(name)?;
+    Ok(Box::new(TimeLimit::new((registration.new)())))
+}
+
+/// Fails with a message naming the env, its action space and what `algorithm` supports, unless the env's
+/// actions are of the `supported` kind.
+pub fn require_action_space(spec: &EnvSpec, supported: SpaceKind, algorithm: &str) -> Result<()> {
+    let actual = spec.action_space.kind();
+    if actual != supported {
+        bail!(
+            "env `{}` has a {actual} action space ({}); {algorithm} supports {supported} action spaces only",
+            spec.id,
+            spec.action_space
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_and_short_names_resolve_to_the_same_env() {
+        assert_eq!(lookup("CartPole-v1").unwrap().id, "CartPole-v1");
+        assert_eq!(lookup("cartpole").unwrap().id, "CartPole-v1");
+        assert_eq!(lookup("mountain_car_continuous").unwrap().id, "MountainCarContinuous-v0");
+        assert_eq!(lookup("MountainCar").unwrap().id, "MountainCar-v0");
+    }
+
+    #[test]
+    fn unknown_name_lists_the_known_ones() {
+        let message = make("CartPole-v7").err().unwrap().to_string();
+        assert!(message.contains("unknown env `CartPole-v7`"), "{message}");
+        for registration in registered() {
+            assert!(message.contains(registration.id), "{message}");
+        }
+    }
+
+    #[test]
+    fn wrong_action_space_names_env_space_and_algorithm() {
+        let env = make("cartpole").unwrap();
+        let message = require_action_space(env.spec(), SpaceKind::Continuous, "sac")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            message,
+            "env `CartPole-v1` has a discrete action space (Discrete(2)); \
+             sac supports continuous (Box) action spaces only"
+        );
+        let pendulum = make("pendulum").unwrap();
+        assert!(require_action_space(pendulum.spec(), SpaceKind::Continuous, "sac").is_ok());
+    }
+}

@@ -1,0 +1,272 @@
+//! N copies of one environment, stepped together with automatic resets.
+//!
+//! Copy `i` is seeded with `seed + i`. When a copy's episode ends, `step` reports the transition's true final
+//! observation (for bootstrapping on truncation) and the episode's return and length, then resets that copy
+//! so `observations` is always what the policy acts on next. Copies may be stepped on worker threads; each
+//! copy owns its state and random generator, so results do not depend on the number of threads.
+
+use crate::env::{Env, EnvSpec};
+use crate::registry;
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// The environment flags every algorithm crate takes (`#[command(flatten)]` it into the crate's config).
+#[derive(clap::Args, Clone, Debug, Serialize)]
+pub struct EnvArgs {
+    /// Environment: a Gymnasium id (`Pendulum-v1`) or short name (`pendulum`); `envs list` shows them all.
+    #[arg(long)]
+    pub env: String,
+    /// Number of environment copies stepped in parallel.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub nr_envs: u64,
+    /// Worker threads that step the copies (1 steps them on the calling thread).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub env_threads: u64,
+}
+
+impl EnvArgs {
+    pub fn make_vec(&self, seed: u64) -> Result<VecEnv> {
+        VecEnv::new(&self.env, self.nr_envs as usize, seed, self.env_threads as usize)
+    }
+}
+
+/// An episode that ended in the last step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeEnd {
+    /// Which copy it ran in.
+    pub env_index: usize,
+    /// Undiscounted sum of rewards.
+    pub episode_return: f64,
+    pub episode_length: usize,
+}
+
+/// What one vector step produced, copy `i` at `[i * dim..(i + 1) * dim]` of each flat array.
+#[derive(Clone, Debug, Default)]
+pub struct VecStep {
+    /// Observations to act on next: after an episode's end, the first observation of the new episode.
+    pub observations: Vec<f32>,
+    /// The true next observation of this transition, also for copies that were reset (store this one in a
+    /// replay buffer, and bootstrap from it on truncation).
+    pub final_observations: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// `spec().info_names.len()` values per copy, from the transition's step.
+    pub infos: Vec<f64>,
+    /// Episodes that ended in this step, by copy index.
+    pub episodes: Vec<EpisodeEnd>,
+}
+
+/// One copy and its part of the last step.
+struct Copy {
+    env: Box<dyn Env>,
+    observation: Vec<f32>,
+    final_observation: Vec<f32>,
+    info: Vec<f64>,
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    episode_return: f64,
+    episode_length: usize,
+    ended: Option<(f64, usize)>,
+}
+
+impl Copy {
+    fn step(&mut self, action: &[f32]) -> Result<()> {
+        let step = self
+            .env
+            .step(action, &mut self.final_observation, &mut self.info)?;
+        self.reward = step.reward;
+        self.terminated = step.terminated;
+        self.truncated = step.truncated;
+        self.episode_return += step.reward;
+        self.episode_length += 1;
+        self.ended = None;
+        if step.done() {
+            self.ended = Some((self.episode_return, self.episode_length));
+            self.episode_return = 0.0;
+            self.episode_length = 0;
+            self.env.reset(None, &mut self.observation)?;
+        } else {
+            self.observation.copy_from_slice(&self.final_observation);
+        }
+        Ok(())
+    }
+}
+
+pub struct VecEnv {
+    spec: EnvSpec,
+    copies: Vec<Copy>,
+    seed: u64,
+    /// Present when stepping on worker threads.
+    pool: Option<rayon::ThreadPool>,
+    last: VecStep,
+}
+
+impl VecEnv {
+    /// `nr_envs` copies of the env named `name`, stepped on `env_threads` threads.
+    pub fn new(name: &str, nr_envs: usize, seed: u64, env_threads: usize) -> Result<VecEnv> {
+        let envs = (0..nr_envs)
+            .map(|_| registry::make(name))
+            .collect::<Result<Vec<_>>>()?;
+        VecEnv::from_envs(envs, seed, env_threads)
+    }
+
+    /// Wraps already-made copies of one environment.
+    pub fn from_envs(envs: Vec<Box<dyn Env>>, seed: u64, env_threads: usize) -> Result<VecEnv> {
+        let Some(first) = envs.first() else {
+            bail!("a vector env needs at least one env copy");
+        };
+        if env_threads == 0 {
+            bail!("--env-threads must be at least 1");
+        }
+        let spec = first.spec().clone();
+        if let Some(other) = envs.iter().find(|e| e.spec().id != spec.id) {
+            bail!(
+                "all copies of a vector env must be one env, got `{}` and `{}`",
+                spec.id,
+                other.spec().id
+            );
+        }
+        let obs_dim = spec.observation_space.flat_dim();
+        let info_dim = spec.info_names.len();
+        let copies = envs
+            .into_iter()
+            .map(|env| Copy {
+                env,
+                observation: vec![0.0; obs_dim],
+                final_observation: vec![0.0; obs_dim],
+                info: vec![0.0; info_dim],
+                reward: 0.0,
+                terminated: false,
+                truncated: false,
+                episode_return: 0.0,
+                episode_length: 0,
+                ended: None,
+            })
+            .collect::<Vec<_>>();
+        let pool = if env_threads > 1 && copies.len() > 1 {
+            let threads = env_threads.min(copies.len());
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("env-worker-{i}"))
+                    .build()
+                    .context("starting env worker threads")?,
+            )
+        } else {
+            None
+        };
+        let n = copies.len();
+        let last = VecStep {
+            observations: vec![0.0; n * obs_dim],
+            final_observations: vec![0.0; n * obs_dim],
+            rewards: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            infos: vec![0.0; n * info_dim],
+            episodes: Vec::with_capacity(n),
+        };
+        Ok(VecEnv {
+            spec,
+            copies,
+            seed,
+            pool,
+            last,
+        })
+    }
+
+    /// The spec of one copy.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    pub fn nr_envs(&self) -> usize {
+        self.copies.len()
+    }
+
+    /// Resets every copy, copy `i` with seed `seed + i`, and returns the first observations.
+    pub fn reset(&mut self) -> Result<&[f32]> {
+        for (i, copy) in self.copies.iter_mut().enumerate() {
+            copy.env
+                .reset(Some(self.seed + i as u64), &mut copy.observation)
+                .with_context(|| format!("resetting env copy {i}"))?;
+            copy.final_observation.copy_from_slice(&copy.observation);
+            copy.info.fill(0.0);
+            (copy.reward, copy.terminated, copy.truncated) = (0.0, false, false);
+            (copy.episode_return, copy.episode_length, copy.ended) = (0.0, 0, None);
+        }
+        self.gather();
+        Ok(&self.last.observations)
+    }
+
+    /// The observations to act on next.
+    pub fn observations(&self) -> &[f32] {
+        &self.last.observations
+    }
+
+    /// Steps every copy with its slice of `actions` (`nr_envs * action_space.flat_dim()` values).
+    pub fn step(&mut self, actions: &[f32]) -> Result<&VecStep> {
+        let action_dim = self.spec.action_space.flat_dim();
+        if actions.len() != self.copies.len() * action_dim {
+            bail!(
+                "env `{}`: expected {} actions ({} copies x {action_dim}), got {}",
+                self.spec.id,
+                self.copies.len() * action_dim,
+                self.copies.len(),
+                actions.len()
+            );
+        }
+        let step_copy = |(i, (copy, action)): (usize, (&mut Copy, &[f32]))| {
+            copy.step(action)
+                .with_context(|| format!("stepping env copy {i}"))
+        };
+        let copies = &mut self.copies;
+        match &self.pool {
+            None => copies
+                .iter_mut()
+                .zip(actions.chunks(action_dim))
+                .enumerate()
+                .try_for_each(step_copy)?,
+            Some(pool) => {
+                // Give each worker one contiguous run of copies rather than one task per copy.
+                let per_worker = copies.len().div_ceil(pool.current_num_threads());
+                pool.install(|| {
+                    copies
+                        .par_iter_mut()
+                        .zip(actions.par_chunks(action_dim))
+                        .enumerate()
+                        .with_min_len(per_worker)
+                        .try_for_each(step_copy)
+                })?
+            }
+        }
+        self.gather();
+        Ok(&self.last)
+    }
+
+    /// Copies each copy's part of the step into the flat arrays of `last`.
+    fn gather(&mut self) {
+        let obs_dim = self.spec.observation_space.flat_dim();
+        let info_dim = self.spec.info_names.len();
+        let last = &mut self.last;
+        last.episodes.clear();
+        for (i, copy) in self.copies.iter().enumerate() {
+            last.observations[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(&copy.observation);
+            last.final_observations[i * obs_dim..(i + 1) * obs_dim]
+                .copy_from_slice(&copy.final_observation);
+            last.infos[i * info_dim..(i + 1) * info_dim].copy_from_slice(&copy.info);
+            last.rewards[i] = copy.reward as f32;
+            last.terminated[i] = copy.terminated;
+            last.truncated[i] = copy.truncated;
+            if let Some((episode_return, episode_length)) = copy.ended {
+                last.episodes.push(EpisodeEnd {
+                    env_index: i,
+                    episode_return,
+                    episode_length,
+                });
+            }
+        }
+    }
+}
