@@ -111,7 +111,10 @@ mod tests {
     fn ids_and_short_names_resolve_to_the_same_env() {
         assert_eq!(lookup("CartPole-v1").unwrap().id, "CartPole-v1");
         assert_eq!(lookup("cartpole").unwrap().id, "CartPole-v1");
-        assert_eq!(lookup("mountain_car_continuous").unwrap().id, "MountainCarContinuous-v0");
+        assert_eq!(
+            lookup("mountain_car_continuous").unwrap().id,
+            "MountainCarContinuous-v0"
+        );
         assert_eq!(lookup("MountainCar").unwrap().id, "MountainCar-v0");
     }
 

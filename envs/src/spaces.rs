@@ -157,6 +157,9 @@ mod tests {
         }
         assert!(space.check(&[0.0, f32::NAN]).is_err());
         assert_eq!(space.to_string(), "Box([-2.0, 0.0], [2.0, 0.5], [2])");
-        assert_eq!(Space::uniform_box(3, -1.0, 1.0).to_string(), "Box(-1, 1, [3])");
+        assert_eq!(
+            Space::uniform_box(3, -1.0, 1.0).to_string(),
+            "Box(-1, 1, [3])"
+        );
     }
 }

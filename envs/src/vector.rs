@@ -27,7 +27,12 @@ pub struct EnvArgs {
 
 impl EnvArgs {
     pub fn make_vec(&self, seed: u64) -> Result<VecEnv> {
-        VecEnv::new(&self.env, self.nr_envs as usize, seed, self.env_threads as usize)
+        VecEnv::new(
+            &self.env,
+            self.nr_envs as usize,
+            seed,
+            self.env_threads as usize,
+        )
     }
 }
 

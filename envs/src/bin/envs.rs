@@ -11,7 +11,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "envs", about = "Inspect, trace and benchmark the rlx-rs environments")]
+#[command(
+    name = "envs",
+    about = "Inspect, trace and benchmark the rlx-rs environments"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -32,7 +35,11 @@ enum Command {
         #[arg(long)]
         init_state: Option<String>,
         /// File of JSON lines, one action array per line.
-        #[arg(long, conflicts_with = "random_actions", required_unless_present = "random_actions")]
+        #[arg(
+            long,
+            conflicts_with = "random_actions",
+            required_unless_present = "random_actions"
+        )]
         actions: Option<PathBuf>,
         /// Take this many uniformly random actions (drawn from a generator seeded with --seed).
         #[arg(long)]
@@ -90,12 +97,6 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// Where a trace's actions come from.
-enum Actions {
-    Lines(Vec<Vec<f32>>),
-    Random { count: usize, rng: ChaCha8Rng },
-}
-
 fn read_action_lines(path: &PathBuf) -> Result<Vec<Vec<f32>>> {
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let mut actions = Vec::new();
@@ -140,12 +141,18 @@ fn trace(
 ) -> Result<()> {
     let mut env = envs::make(name)?;
     let spec = env.spec().clone();
-    let mut actions = match (actions, random_actions) {
-        (Some(path), _) => Actions::Lines(read_action_lines(&path)?),
-        (None, Some(count)) => Actions::Random {
-            count,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        },
+    let actions = match (actions, random_actions) {
+        (Some(path), _) => read_action_lines(&path)?,
+        (None, Some(count)) => {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut action = vec![0.0; spec.action_space.flat_dim()];
+            (0..count)
+                .map(|_| {
+                    spec.action_space.sample(&mut rng, &mut action);
+                    action.clone()
+                })
+                .collect()
+        }
         (None, None) => bail!("give --actions FILE or --random-actions N"),
     };
     let mut observation = vec![0.0; spec.observation_space.flat_dim()];
@@ -157,23 +164,16 @@ fn trace(
         env.set_state(&PhysicalState::from_json(&value)?, &mut observation)?;
     }
     let mut out = BufWriter::new(std::io::stdout().lock());
-    writeln!(out, "{}", serde_json::to_string(&TraceStart { observation: &observation })?)?;
-    let mut action = vec![0.0; spec.action_space.flat_dim()];
-    for step_index in 0.. {
-        match &mut actions {
-            Actions::Lines(lines) => match lines.get(step_index) {
-                Some(line) => action.clone_from(line),
-                None => break,
-            },
-            Actions::Random { count, rng } => {
-                if step_index >= *count {
-                    break;
-                }
-                spec.action_space.sample(rng, &mut action);
-            }
-        }
+    writeln!(
+        out,
+        "{}",
+        serde_json::to_string(&TraceStart {
+            observation: &observation
+        })?
+    )?;
+    for (step_index, action) in actions.iter().enumerate() {
         let step = env
-            .step(&action, &mut observation, &mut info)
+            .step(action, &mut observation, &mut info)
             .with_context(|| format!("step {}", step_index + 1))?;
         let line = TraceStep {
             observation: &observation,

@@ -76,7 +76,11 @@ impl Env for CartPole {
 
     fn step(&mut self, action: &[f32], observation: &mut [f32], _info: &mut [f64]) -> Result<Step> {
         let [x, x_dot, theta, theta_dot] = self.state;
-        let force = if action[0] == 1.0 { FORCE_MAG } else { -FORCE_MAG };
+        let force = if action[0] == 1.0 {
+            FORCE_MAG
+        } else {
+            -FORCE_MAG
+        };
         let (sin_theta, cos_theta) = (theta.sin(), theta.cos());
         // Barto, Sutton & Anderson (1983), with the pole's mass distributed along its length.
         let temp = (force + POLE_MASS_LENGTH * (theta_dot * theta_dot) * sin_theta) / TOTAL_MASS;

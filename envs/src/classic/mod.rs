@@ -41,10 +41,9 @@ fn state_vector<const N: usize>(id: &str, state: &PhysicalState) -> Result<[f64;
             out.copy_from_slice(values);
             Ok(out)
         }
-        PhysicalState::Vector(values) => bail!(
-            "env `{id}` has a state of {N} values, got {}",
-            values.len()
-        ),
+        PhysicalState::Vector(values) => {
+            bail!("env `{id}` has a state of {N} values, got {}", values.len())
+        }
         PhysicalState::QposQvel { .. } => {
             bail!("env `{id}` is classic control: give its state as {{\"state\": [...]}}, not qpos/qvel")
         }

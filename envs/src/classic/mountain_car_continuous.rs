@@ -17,8 +17,9 @@ pub struct MountainCarContinuous {
     spec: EnvSpec,
     /// position, velocity.
     state: [f64; 2],
-    /// Gymnasium stores this env's state as float32 after the first step, and NumPy then does the step's
-    /// arithmetic in float32. We follow it, so long episodes stay on Gymnasium's trajectory.
+    /// Gymnasium stores this env's state as float32 after the first step, and NumPy then computes the
+    /// acceleration in float32. Following it keeps 1000-step episodes within 3e-7 of Gymnasium's (4e-6 off
+    /// otherwise).
     state_is_f32: bool,
     rng: ChaCha8Rng,
 }
@@ -84,23 +85,13 @@ impl Env for MountainCarContinuous {
 
     fn step(&mut self, action: &[f32], observation: &mut [f32], _info: &mut [f64]) -> Result<Step> {
         let [mut position, mut velocity] = self.state;
-        let acceleration = self.acceleration(action[0], position);
-        // In float32 state, adding a Python float stays float32.
-        let add = |a: f64, b: f64| if self.state_is_f32 { f64::from(a as f32 + b as f32) } else { a + b };
-        velocity = add(velocity, acceleration).clamp(-MAX_SPEED, MAX_SPEED);
-        position = add(position, velocity).clamp(MIN_POSITION, MAX_POSITION);
+        velocity = (velocity + self.acceleration(action[0], position)).clamp(-MAX_SPEED, MAX_SPEED);
+        position = (position + velocity).clamp(MIN_POSITION, MAX_POSITION);
         if position == MIN_POSITION && velocity < 0.0 {
             velocity = 0.0;
         }
-        let reached = |value: f64, goal: f64| {
-            if self.state_is_f32 {
-                value as f32 >= goal as f32
-            } else {
-                value >= goal
-            }
-        };
-        let terminated = reached(position, GOAL_POSITION) && reached(velocity, 0.0);
-        self.state = [position as f32 as f64, velocity as f32 as f64];
+        let terminated = position >= GOAL_POSITION && velocity >= 0.0;
+        self.state = [position, velocity].map(|s| f64::from(s as f32));
         self.state_is_f32 = true;
         self.observe(observation);
         // The energy penalty uses the unclipped action.

@@ -65,7 +65,10 @@ impl Env for Pendulum {
 
     fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
         super::reseed(&mut self.rng, seed);
-        self.state = [self.rng.random_range(-PI..PI), self.rng.random_range(-1.0..1.0)];
+        self.state = [
+            self.rng.random_range(-PI..PI),
+            self.rng.random_range(-1.0..1.0),
+        ];
         self.observe(observation);
         Ok(())
     }
@@ -76,7 +79,9 @@ impl Env for Pendulum {
         let torque = action[0].clamp(-MAX_TORQUE, MAX_TORQUE);
         // The cost is of the state before the step.
         let angle = angle_normalize(theta);
-        let cost = angle * angle + 0.1 * (theta_dot * theta_dot) + f64::from(0.001_f32 * (torque * torque));
+        let cost = angle * angle
+            + 0.1 * (theta_dot * theta_dot)
+            + f64::from(0.001_f32 * (torque * torque));
         let angular_acc =
             3.0 * G / (2.0 * L) * theta.sin() + f64::from((3.0 / (M * L * L)) as f32 * torque);
         // Semi-implicit Euler: the angle advances with the new, clipped velocity.

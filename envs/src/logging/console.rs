@@ -25,11 +25,16 @@ fn civil_from_days(days: i64) -> (i64, u32, u32) {
     let z = days + 719_468;
     let era = z.div_euclid(146_097);
     let day_of_era = z.rem_euclid(146_097);
-    let year_of_era = (day_of_era - day_of_era / 1460 + day_of_era / 36_524 - day_of_era / 146_096) / 365;
+    let year_of_era =
+        (day_of_era - day_of_era / 1460 + day_of_era / 36_524 - day_of_era / 146_096) / 365;
     let day_of_year = day_of_era - (365 * year_of_era + year_of_era / 4 - year_of_era / 100);
     let month_index = (5 * day_of_year + 2) / 153;
     let day = (day_of_year - (153 * month_index + 2) / 5 + 1) as u32;
-    let month = if month_index < 10 { month_index + 3 } else { month_index - 9 } as u32;
+    let month = if month_index < 10 {
+        month_index + 3
+    } else {
+        month_index - 9
+    } as u32;
     let year = year_of_era + era * 400 + i64::from(month <= 2);
     (year, month, day)
 }
@@ -101,8 +106,14 @@ mod tests {
         let table = box_table(&metrics);
         let lines: Vec<&str> = table.lines().collect();
         assert_eq!(lines.len(), 5);
-        assert!(lines[1].starts_with("│ rollout/episode_return        │ -0.33333333333 │"), "{table}");
-        assert!(lines[2].contains("time/sps") && lines[2].contains("1234 "), "{table}");
+        assert!(
+            lines[1].starts_with("│ rollout/episode_return        │ -0.33333333333 │"),
+            "{table}"
+        );
+        assert!(
+            lines[2].contains("time/sps") && lines[2].contains("1234 "),
+            "{table}"
+        );
         assert!(lines[3].contains("loss/q_loss"), "{table}");
         assert!(lines.iter().all(|l| l.chars().count() == 50), "{table}");
     }

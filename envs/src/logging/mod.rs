@@ -113,8 +113,11 @@ impl Logger {
             "config": config,
         });
         let config_path = run_dir.join("config.json");
-        std::fs::write(&config_path, serde_json::to_string_pretty(&config_json)? + "\n")
-            .with_context(|| format!("writing {}", config_path.display()))?;
+        std::fs::write(
+            &config_path,
+            serde_json::to_string_pretty(&config_json)? + "\n",
+        )
+        .with_context(|| format!("writing {}", config_path.display()))?;
         let csv = CsvLog::create(&run_dir.join("progress.csv"))?;
         let tensorboard = if run.track_tb {
             Some(EventWriter::create(&run_dir)?)
@@ -199,7 +202,8 @@ impl Logger {
         }
         self.csv.write_row(global_step, &metrics)?;
         if let Some(tensorboard) = &mut self.tensorboard {
-            tensorboard.write_scalars(global_step, metrics.iter().map(|(t, v)| (t.as_str(), *v)))?;
+            tensorboard
+                .write_scalars(global_step, metrics.iter().map(|(t, v)| (t.as_str(), *v)))?;
             tensorboard.flush()?;
         }
         self.last_write = (now, global_step);
@@ -211,7 +215,8 @@ impl Logger {
         let elapsed = self.started.elapsed();
         let remaining = self.total_timesteps.saturating_sub(global_step);
         let average_sps = global_step as f64 / elapsed.as_secs_f64().max(1e-9);
-        let eta = (average_sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / average_sps));
+        let eta =
+            (average_sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / average_sps));
         let done = 100.0 * global_step as f64 / self.total_timesteps.max(1) as f64;
         let recent = match self.recent_return() {
             Some(r) => format!("return {r:.2} (last {})", self.recent_returns.len()),

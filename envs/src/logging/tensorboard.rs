@@ -16,7 +16,11 @@ fn crc32c(data: &[u8]) -> u32 {
     for &byte in data {
         crc ^= u32::from(byte);
         for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0x82F6_3B78 } else { crc >> 1 };
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0x82F6_3B78
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -115,9 +119,11 @@ impl EventWriter {
         let header = (data.len() as u64).to_le_bytes();
         self.scratch.clear();
         self.scratch.extend_from_slice(&header);
-        self.scratch.extend_from_slice(&masked_crc32c(&header).to_le_bytes());
+        self.scratch
+            .extend_from_slice(&masked_crc32c(&header).to_le_bytes());
         self.scratch.extend_from_slice(data);
-        self.scratch.extend_from_slice(&masked_crc32c(data).to_le_bytes());
+        self.scratch
+            .extend_from_slice(&masked_crc32c(data).to_le_bytes());
         self.file
             .write_all(&self.scratch)
             .with_context(|| format!("writing {}", self.path.display()))

@@ -1,0 +1,135 @@
+//! The run folder a training run leaves behind: config.json, progress.csv and a TensorBoard file that
+//! TensorBoard itself reads back.
+
+use envs::logging::{Logger, RunArgs};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn temp_runs_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rlx-logging-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn run_args(runs_dir: &Path, track_tb: bool) -> RunArgs {
+    RunArgs {
+        project_name: "proj".into(),
+        exp_name: "exp".into(),
+        run_name: "run1".into(),
+        track_console: true,
+        track_tb,
+        runs_dir: runs_dir.to_path_buf(),
+    }
+}
+
+/// Logs three steps, with `eval/episode_return` appearing only at the second.
+fn log_three_steps(logger: &mut Logger) {
+    logger.add("loss/q_loss", 1.0);
+    logger.add("loss/q_loss", 2.0);
+    logger.add_episodes(&[envs::EpisodeEnd {
+        env_index: 0,
+        episode_return: -150.5,
+        episode_length: 200,
+    }]);
+    logger.write(1000).unwrap();
+    logger.add("loss/q_loss", 0.5);
+    logger.add("eval/episode_return", -120.0);
+    logger.write(2000).unwrap();
+    logger.add("loss/q_loss", 0.25);
+    logger.write(3000).unwrap();
+}
+
+#[test]
+fn run_folder_holds_config_and_progress_csv() {
+    let runs = temp_runs_dir("csv");
+    let config = serde_json::json!({"learning_rate": 0.0003, "env": "pendulum"});
+    let mut logger = Logger::create(&run_args(&runs, false), &config, 3000).unwrap();
+    log_three_steps(&mut logger);
+    let run_dir = runs.join("proj/exp/run1");
+    assert_eq!(logger.run_dir(), run_dir);
+    assert!(run_dir.join("models").is_dir());
+
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(saved["config"]["learning_rate"], 0.0003);
+    assert!(saved["command_line"]
+        .as_array()
+        .is_some_and(|a| !a.is_empty()));
+
+    let csv = std::fs::read_to_string(run_dir.join("progress.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 4, "{csv}");
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let cell =
+        |row: usize, name: &str| lines[row].split(',').nth(column(name)).unwrap().to_string();
+    assert_eq!(cell(1, "global_step"), "1000");
+    assert_eq!(
+        cell(1, "loss/q_loss"),
+        "1.5",
+        "the mean of the values added"
+    );
+    assert_eq!(cell(1, "rollout/episode_return"), "-150.5");
+    assert_eq!(
+        cell(1, "eval/episode_return"),
+        "",
+        "a column added later is blank before"
+    );
+    assert_eq!(cell(2, "eval/episode_return"), "-120");
+    assert_eq!(cell(3, "loss/q_loss"), "0.25");
+    assert_eq!(cell(3, "steps/nr_episodes"), "1");
+    assert!(
+        lines.iter().all(|l| l.split(',').count() == header.len()),
+        "{csv}"
+    );
+    std::fs::remove_dir_all(&runs).unwrap();
+}
+
+#[test]
+fn tensorboard_reads_back_every_scalar() {
+    let runs = temp_runs_dir("tb");
+    let mut logger = Logger::create(&run_args(&runs, true), &serde_json::json!({}), 3000).unwrap();
+    log_three_steps(&mut logger);
+    drop(logger);
+
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv/bin/python");
+    assert!(
+        python.exists(),
+        "{} is missing: run scripts/setup",
+        python.display()
+    );
+    let output = Command::new(&python)
+        .arg(root.join("scripts/read_tensorboard.py"))
+        .arg(runs.join("proj/exp/run1"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let mut scalars: BTreeMap<(String, i64), f64> = BTreeMap::new();
+    for line in String::from_utf8(output.stdout).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let key = (
+            v["tag"].as_str().unwrap().to_string(),
+            v["step"].as_i64().unwrap(),
+        );
+        scalars.insert(key, v["value"].as_f64().unwrap());
+    }
+    let at = |tag: &str, step: i64| scalars.get(&(tag.to_string(), step)).copied();
+    assert_eq!(at("loss/q_loss", 1000), Some(1.5));
+    assert_eq!(at("loss/q_loss", 2000), Some(0.5));
+    assert_eq!(at("loss/q_loss", 3000), Some(0.25));
+    assert_eq!(at("rollout/episode_return", 1000), Some(-150.5));
+    assert_eq!(at("rollout/episode_length", 1000), Some(200.0));
+    assert_eq!(at("eval/episode_return", 2000), Some(-120.0));
+    assert_eq!(at("steps/nr_env_steps", 3000), Some(3000.0));
+    assert!(at("time/sps", 3000).is_some());
+    // 3 writes: 3 x (q_loss + nr_env_steps + nr_episodes + sps) + 2 episode metrics + 1 eval metric.
+    assert_eq!(scalars.len(), 15, "{scalars:?}");
+    std::fs::remove_dir_all(&runs).unwrap();
+}

@@ -1,0 +1,220 @@
+//! The `envs` command line, run as a user would.
+
+use rlx_tests::run_envs;
+
+fn stdout(args: &[&str]) -> String {
+    let output = run_envs(args);
+    assert!(
+        output.status.success(),
+        "envs {args:?} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout).unwrap()
+}
+
+fn json_lines(text: &str) -> Vec<serde_json::Value> {
+    text.lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn list_shows_every_classic_env_with_its_short_name() {
+    let listing = stdout(&["list"]);
+    for (id, short) in [
+        ("CartPole-v1", "cartpole"),
+        ("Pendulum-v1", "pendulum"),
+        ("MountainCar-v0", "mountain-car"),
+        ("MountainCarContinuous-v0", "mountain-car-continuous"),
+        ("Acrobot-v1", "acrobot"),
+    ] {
+        assert!(
+            listing
+                .lines()
+                .any(|l| l.starts_with(id) && l.contains(short)),
+            "{id}: {listing}"
+        );
+    }
+}
+
+#[test]
+fn info_reports_spaces_and_time_limit() {
+    let info: serde_json::Value = serde_json::from_str(&stdout(&["info", "Pendulum-v1"])).unwrap();
+    assert_eq!(info["id"], "Pendulum-v1");
+    assert_eq!(info["max_episode_steps"], 200);
+    assert_eq!(info["action_space"]["kind"], "box");
+    assert_eq!(info["action_space"]["high"][0], 2.0);
+    assert_eq!(info["observation_space"]["shape"][0], 3);
+    let cartpole: serde_json::Value = serde_json::from_str(&stdout(&["info", "cartpole"])).unwrap();
+    assert_eq!(
+        cartpole["action_space"],
+        serde_json::json!({"kind": "discrete", "n": 2})
+    );
+}
+
+#[test]
+fn trace_pendulum_prints_a_start_line_and_200_step_lines() {
+    let lines = json_lines(&stdout(&[
+        "trace",
+        "pendulum",
+        "--seed",
+        "1",
+        "--random-actions",
+        "200",
+    ]));
+    assert_eq!(lines.len(), 201);
+    assert_eq!(
+        lines[0].as_object().unwrap().len(),
+        1,
+        "the start line holds the observation only"
+    );
+    for (t, line) in lines[1..].iter().enumerate() {
+        let keys: Vec<&String> = line.as_object().unwrap().keys().collect();
+        assert_eq!(
+            keys,
+            ["observation", "reward", "terminated", "truncated", "info"],
+            "step {t}"
+        );
+        assert_eq!(line["observation"].as_array().unwrap().len(), 3);
+        assert!(line["reward"].as_f64().unwrap() <= 0.0);
+    }
+    assert_eq!(
+        lines[200]["truncated"], true,
+        "Pendulum-v1 truncates at 200 steps"
+    );
+    assert_eq!(lines[199]["truncated"], false);
+    // Same seed, same trace.
+    assert_eq!(
+        stdout(&[
+            "trace",
+            "pendulum",
+            "--seed",
+            "1",
+            "--random-actions",
+            "200"
+        ]),
+        stdout(&[
+            "trace",
+            "pendulum",
+            "--seed",
+            "1",
+            "--random-actions",
+            "200"
+        ])
+    );
+}
+
+#[test]
+fn trace_starts_from_a_given_state_and_replays_an_action_file() {
+    let dir = std::env::temp_dir().join(format!("rlx-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let actions = dir.join("actions.jsonl");
+    std::fs::write(&actions, "[1]\n[1]\n[0]\n").unwrap();
+    let lines = json_lines(&stdout(&[
+        "trace",
+        "CartPole-v1",
+        "--seed",
+        "5",
+        "--init-state",
+        r#"{"state": [0.1, 0.0, -0.05, 0.0]}"#,
+        "--actions",
+        actions.to_str().unwrap(),
+    ]));
+    assert_eq!(lines.len(), 4, "start + one line per action");
+    let start: Vec<f32> = serde_json::from_value(lines[0]["observation"].clone()).unwrap();
+    assert_eq!(start, [0.1, 0.0, -0.05, 0.0]);
+    // One step of explicit Euler moves x by tau * x_dot = 0 and pushes x_dot to the right.
+    let first: Vec<f32> = serde_json::from_value(lines[1]["observation"].clone()).unwrap();
+    assert_eq!(first[0], 0.1);
+    assert!(first[1] > 0.0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn trace_stops_at_the_end_of_the_episode() {
+    // Random actions topple the pole long before 300 steps.
+    let lines = json_lines(&stdout(&[
+        "trace",
+        "cartpole",
+        "--seed",
+        "0",
+        "--random-actions",
+        "300",
+    ]));
+    assert!(lines.len() < 301);
+    let last = lines.last().unwrap();
+    assert!(last["terminated"] == true || last["truncated"] == true);
+}
+
+#[test]
+fn bench_reports_steps_per_second() {
+    let report: serde_json::Value = serde_json::from_str(&stdout(&[
+        "bench",
+        "cartpole",
+        "--steps",
+        "20000",
+        "--nr-envs",
+        "4",
+    ]))
+    .unwrap();
+    assert_eq!(report["env"], "CartPole-v1");
+    assert_eq!(report["env_steps"], 20000);
+    assert!(report["steps_per_second"].as_f64().unwrap() > 0.0);
+    assert!(report["episodes"].as_u64().unwrap() > 0);
+}
+
+fn error_of(args: &[&str]) -> String {
+    let output = run_envs(args);
+    assert!(!output.status.success(), "envs {args:?} should fail");
+    let stderr = String::from_utf8(output.stderr).unwrap();
+    assert!(
+        !stderr.contains("panicked"),
+        "a clear error, not a panic: {stderr}"
+    );
+    stderr
+}
+
+#[test]
+fn bad_input_gets_a_clear_error() {
+    let unknown = error_of(&["info", "HalfCheetah-v9"]);
+    assert!(
+        unknown.contains("unknown env `HalfCheetah-v9`") && unknown.contains("CartPole-v1"),
+        "{unknown}"
+    );
+    let wrong_state = error_of(&[
+        "trace",
+        "cartpole",
+        "--seed",
+        "1",
+        "--init-state",
+        r#"{"state": [1, 2]}"#,
+        "--random-actions",
+        "3",
+    ]);
+    assert!(wrong_state.contains("4 values, got 2"), "{wrong_state}");
+    let not_json = error_of(&[
+        "trace",
+        "cartpole",
+        "--seed",
+        "1",
+        "--init-state",
+        "{state",
+        "--random-actions",
+        "3",
+    ]);
+    assert!(
+        not_json.contains("--init-state is not valid JSON"),
+        "{not_json}"
+    );
+    let missing = error_of(&[
+        "trace",
+        "cartpole",
+        "--seed",
+        "1",
+        "--actions",
+        "/nonexistent/actions.jsonl",
+    ]);
+    assert!(missing.contains("/nonexistent/actions.jsonl"), "{missing}");
+    let zero_envs = error_of(&["bench", "cartpole", "--nr-envs", "0"]);
+    assert!(zero_envs.contains("--nr-envs"), "{zero_envs}");
+}
