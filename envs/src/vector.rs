@@ -20,7 +20,8 @@ pub struct EnvArgs {
     /// Number of environment copies stepped in parallel.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub nr_envs: u64,
-    /// Worker threads that step the copies (1 steps them on the calling thread).
+    /// Worker threads that step the copies (1: on the calling thread). Handing work to threads costs ~10 µs
+    /// per vector step, so this pays off for MuJoCo or socket envs, not for classic control.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub env_threads: u64,
 }
