@@ -2,15 +2,18 @@
 """Records Gymnasium reference traces that the Rust conformance tests replay.
 
 For each environment and start: reset Gymnasium's env with a seed, read the physical state
-(`env.unwrapped.state`), then step with a fixed action sequence until the episode ends, recording
-observation, reward, terminated and truncated at every step. The Rust test sets the same state and
-replays the actions, so the two random streams (NumPy's PCG64, our ChaCha8) never need to agree.
+(`env.unwrapped.state` for classic control, `data.qpos`/`data.qvel` for MuJoCo), then step with a fixed
+action sequence, recording observation, reward, terminated, truncated (and MuJoCo's scalar `info`) at every
+step. The Rust test sets the same state and replays the actions, so the two random streams (NumPy's PCG64,
+our ChaCha8) never need to agree. MuJoCo traces use the `mujoco==3.17.0` bindings, the same physics binary
+rlx-rs links.
 
-Usage: scripts/fixtures  (runs this with the pinned Gymnasium of .venv)
-       .venv/bin/python scripts/record_fixtures.py [--out envs/tests/fixtures/classic]
+Usage: scripts/fixtures [classic|mujoco]  (runs this with the pinned packages of .venv)
+Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/mujoco/<id>.json.gz
 """
 
 import argparse
+import gzip
 import json
 import math
 import pathlib
@@ -20,8 +23,8 @@ import numpy as np
 
 
 def f32(value):
-    """A float32 as the Python float of the same value (JSON then round-trips it exactly)."""
-    return float(np.float32(value))
+    """A float32 as the shortest decimal that reads back as the same float32 (keeps fixtures small)."""
+    return float(str(np.float32(value)))
 
 
 # Policies that steer an episode to the branch we want to cover (termination, clipping, the time limit).
@@ -96,18 +99,77 @@ def to_json(document):
     return text.replace('{"observation"', '\n{"observation"') + "\n"
 
 
+MUJOCO_IDS = [f"{name}-{version}" for version in ("v5", "v4") for name in (
+    "Humanoid", "HalfCheetah", "Hopper", "Walker2d", "Ant", "Swimmer", "Reacher", "InvertedPendulum",
+    "InvertedDoublePendulum", "HumanoidStandup")] + ["Pusher-v5"]
+MUJOCO_STEPS_PER_START = 300
+MUJOCO_MIN_STEPS = 600
+
+
+def record_mujoco_start(env_id, seed, gentle):
+    """One start: up to 300 steps or the episode's end. Gentle starts scale random actions by 0.1, which
+    keeps the walkers up for longer; the others usually fall, covering termination."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    data = env.unwrapped.data
+    episode = {"seed": seed, "policy": "gentle" if gentle else "random",
+               "qpos": data.qpos.tolist(), "qvel": data.qvel.tolist(),
+               "initial_observation": [f32(v) for v in obs], "actions": [], "steps": []}
+    for _ in range(MUJOCO_STEPS_PER_START):
+        action = env.action_space.sample()
+        if gentle:
+            action = (action * np.float32(0.1)).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        scalars = {k: float(v) for k, v in info.items() if np.ndim(v) == 0}
+        episode["actions"].append([f32(v) for v in action])
+        episode["steps"].append({"observation": [f32(v) for v in obs], "reward": float(reward),
+                                 "terminated": bool(terminated), "truncated": bool(truncated), "info": scalars})
+        if terminated or truncated:
+            break
+    env.close()
+    return episode
+
+
+def record_mujoco(out):
+    out.mkdir(parents=True, exist_ok=True)
+    import mujoco
+    for env_id in MUJOCO_IDS:
+        episodes, seed = [], 0
+        while len(episodes) < 2 or sum(len(e["steps"]) for e in episodes) < MUJOCO_MIN_STEPS:
+            seed += 1
+            episodes.append(record_mujoco_start(env_id, seed, gentle=seed % 2 == 0))
+        document = {"env_id": env_id, "gymnasium_version": gym.__version__, "mujoco_version": mujoco.__version__,
+                    "episodes": episodes}
+        path = out / f"{env_id}.json.gz"
+        # mtime=0 keeps a regenerated, unchanged fixture byte-identical.
+        with gzip.GzipFile(path, "wb", mtime=0) as f:
+            f.write(to_json(document).encode())
+        lengths = [len(e["steps"]) for e in episodes]
+        ends = sum(e["steps"][-1]["terminated"] for e in episodes)
+        print(f"{env_id}: {len(episodes)} starts, lengths {lengths}, {ends} terminated -> {path}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=pathlib.Path(__file__).resolve().parent.parent / "envs/tests/fixtures/classic",
+    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "all"], default="all")
+    parser.add_argument("--out", default=pathlib.Path(__file__).resolve().parent.parent / "envs/tests/fixtures",
                         type=pathlib.Path)
     args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    if args.family in ("mujoco", "all"):
+        record_mujoco(args.out / "mujoco")
+    if args.family in ("classic", "all"):
+        record_classic(args.out / "classic")
+
+
+def record_classic(out):
+    out.mkdir(parents=True, exist_ok=True)
     for env_id, starts in PLAN:
         episodes = [record_episode(env_id, seed, name, factory) for seed, name, factory in starts]
         ends = [("terminated" if e["steps"][-1]["terminated"] else "truncated") for e in episodes]
         document = {"env_id": env_id, "gymnasium_version": gym.__version__, "numpy_version": np.__version__,
                     "episodes": episodes}
-        path = args.out / f"{env_id}.json"
+        path = out / f"{env_id}.json"
         path.write_text(to_json(document))
         lengths = [len(e["steps"]) for e in episodes]
         print(f"{env_id}: {len(episodes)} episodes, lengths {lengths}, ends {ends} -> {path}")

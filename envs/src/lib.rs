@@ -5,11 +5,13 @@
 //! - [`vector`]: N copies with auto-reset, true final observations and episode statistics.
 //! - [`registry`]: [`make`] by Gymnasium id or short name, and the algorithm/env compatibility check.
 //! - [`classic`]: CartPole, Pendulum, MountainCar (both), Acrobot, exactly as Gymnasium 1.x.
+//! - [`mujoco`]: Gymnasium's MuJoCo suite, v5 and v4, on mujoco-rs and the same MuJoCo binary.
 //! - [`logging`]: the run folder, `progress.csv`, TensorBoard event files and console output.
 
 pub mod classic;
 pub mod env;
 pub mod logging;
+pub mod mujoco;
 pub mod registry;
 pub mod spaces;
 pub mod vector;

@@ -2,8 +2,9 @@
 
 use crate::classic;
 use crate::env::{Env, EnvSpec, TimeLimit};
+use crate::mujoco::{self, Version};
 use crate::spaces::SpaceKind;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 
 /// One environment `envs` can make.
 pub struct Registration {
@@ -13,11 +14,23 @@ pub struct Registration {
     pub short_name: &'static str,
     /// Family shown by `envs list`, e.g. `classic control`.
     pub family: &'static str,
-    new: fn() -> Box<dyn Env>,
+    new: fn() -> Result<Box<dyn Env>>,
 }
 
-fn boxed<E: Env + Default + 'static>() -> Box<dyn Env> {
-    Box::new(E::default())
+fn boxed<E: Env + Default + 'static>() -> Result<Box<dyn Env>> {
+    Ok(Box::new(E::default()))
+}
+
+/// A MuJoCo env of one Gymnasium version.
+macro_rules! mujoco {
+    ($id:literal, $short:literal, $env:ident, $version:ident) => {
+        Registration {
+            id: $id,
+            short_name: $short,
+            family: "mujoco",
+            new: || mujoco::$env::make(Version::$version),
+        }
+    };
 }
 
 static REGISTRY: &[Registration] = &[
@@ -51,6 +64,58 @@ static REGISTRY: &[Registration] = &[
         family: "classic control",
         new: boxed::<classic::Acrobot>,
     },
+    // Short names select v5, Gymnasium's current version; full ids select either.
+    mujoco!("Humanoid-v5", "humanoid", Humanoid, V5),
+    mujoco!("HalfCheetah-v5", "half-cheetah", HalfCheetah, V5),
+    mujoco!("Hopper-v5", "hopper", Hopper, V5),
+    mujoco!("Walker2d-v5", "walker2d", Walker2d, V5),
+    mujoco!("Ant-v5", "ant", Ant, V5),
+    mujoco!("Swimmer-v5", "swimmer", Swimmer, V5),
+    mujoco!("Reacher-v5", "reacher", Reacher, V5),
+    mujoco!("Pusher-v5", "pusher", Pusher, V5),
+    mujoco!(
+        "InvertedPendulum-v5",
+        "inverted-pendulum",
+        InvertedPendulum,
+        V5
+    ),
+    mujoco!(
+        "InvertedDoublePendulum-v5",
+        "inverted-double-pendulum",
+        InvertedDoublePendulum,
+        V5
+    ),
+    mujoco!(
+        "HumanoidStandup-v5",
+        "humanoid-standup",
+        HumanoidStandup,
+        V5
+    ),
+    mujoco!("Humanoid-v4", "humanoid-v4", Humanoid, V4),
+    mujoco!("HalfCheetah-v4", "half-cheetah-v4", HalfCheetah, V4),
+    mujoco!("Hopper-v4", "hopper-v4", Hopper, V4),
+    mujoco!("Walker2d-v4", "walker2d-v4", Walker2d, V4),
+    mujoco!("Ant-v4", "ant-v4", Ant, V4),
+    mujoco!("Swimmer-v4", "swimmer-v4", Swimmer, V4),
+    mujoco!("Reacher-v4", "reacher-v4", Reacher, V4),
+    mujoco!(
+        "InvertedPendulum-v4",
+        "inverted-pendulum-v4",
+        InvertedPendulum,
+        V4
+    ),
+    mujoco!(
+        "InvertedDoublePendulum-v4",
+        "inverted-double-pendulum-v4",
+        InvertedDoublePendulum,
+        V4
+    ),
+    mujoco!(
+        "HumanoidStandup-v4",
+        "humanoid-standup-v4",
+        HumanoidStandup,
+        V4
+    ),
 ];
 
 /// Every environment `envs` can make, in `envs list` order.
@@ -86,7 +151,8 @@ pub fn lookup(name: &str) -> Result<&'static Registration> {
 /// Gymnasium's `gymnasium.make` does.
 pub fn make(name: &str) -> Result<Box<dyn Env>> {
     let registration = lookup(name)?;
-    Ok(Box::new(TimeLimit::new((registration.new)())))
+    let env = (registration.new)().with_context(|| format!("making env `{}`", registration.id))?;
+    Ok(Box::new(TimeLimit::new(env)))
 }
 
 /// Fails with a message naming the env, its action space and what `algorithm` supports, unless the env's

@@ -1,0 +1,157 @@
+//! Replays Gymnasium's MuJoCo traces (recorded by `scripts/record_fixtures.py` with the `mujoco==3.17.0`
+//! bindings, the binary rlx-rs links) and requires agreement at every step: observation, reward and every
+//! `info` value we report within 1e-6 (relative, or absolute below 1), terminated and truncated exactly.
+
+use envs::{Env, PhysicalState};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::PathBuf;
+
+const TOLERANCE: f64 = 1e-6;
+
+#[derive(Deserialize)]
+struct Fixture {
+    env_id: String,
+    episodes: Vec<Episode>,
+}
+
+#[derive(Deserialize)]
+struct Episode {
+    seed: u64,
+    policy: String,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    initial_observation: Vec<f32>,
+    actions: Vec<Vec<f32>>,
+    steps: Vec<Expected>,
+}
+
+#[derive(Deserialize)]
+struct Expected {
+    observation: Vec<f32>,
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    info: BTreeMap<String, f64>,
+}
+
+fn close(actual: f64, expected: f64) -> bool {
+    (actual - expected).abs() <= TOLERANCE * expected.abs().max(1.0)
+}
+
+fn assert_observation(context: &str, actual: &[f32], expected: &[f32]) {
+    assert_eq!(actual.len(), expected.len(), "{context}: observation size");
+    for (i, (&a, &e)) in actual.iter().zip(expected).enumerate() {
+        assert!(
+            close(a.into(), e.into()),
+            "{context}: observation[{i}] is {a}, Gymnasium has {e}"
+        );
+    }
+}
+
+fn replay(env_id: &str) {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/mujoco")
+        .join(format!("{env_id}.json.gz"));
+    let file = std::fs::File::open(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (regenerate with scripts/fixtures mujoco)",
+            path.display()
+        )
+    });
+    let mut text = String::new();
+    flate2::read::GzDecoder::new(file)
+        .read_to_string(&mut text)
+        .unwrap();
+    let fixture: Fixture = serde_json::from_str(&text).unwrap();
+    assert_eq!(fixture.env_id, env_id);
+
+    let mut env = envs::make(env_id).unwrap_or_else(|e| panic!("{e:#}"));
+    let spec = env.spec().clone();
+    let mut observation = vec![0.0; spec.observation_space.flat_dim()];
+    let mut info = vec![0.0; spec.info_names.len()];
+    let mut compared = 0;
+    for episode in &fixture.episodes {
+        let name = format!("{env_id} seed {} ({})", episode.seed, episode.policy);
+        env.reset(Some(episode.seed), &mut observation).unwrap();
+        let state = PhysicalState::QposQvel {
+            qpos: episode.qpos.clone(),
+            qvel: episode.qvel.clone(),
+        };
+        env.set_state(&state, &mut observation).unwrap();
+        assert_observation(
+            &format!("{name}, start"),
+            &observation,
+            &episode.initial_observation,
+        );
+        for (t, (action, expected)) in episode.actions.iter().zip(&episode.steps).enumerate() {
+            let context = format!("{name}, step {}", t + 1);
+            let step = env.step(action, &mut observation, &mut info).unwrap();
+            assert_observation(&context, &observation, &expected.observation);
+            assert!(
+                close(step.reward, expected.reward),
+                "{context}: reward {} vs Gymnasium's {}",
+                step.reward,
+                expected.reward
+            );
+            assert_eq!(
+                step.terminated, expected.terminated,
+                "{context}: terminated"
+            );
+            assert_eq!(step.truncated, expected.truncated, "{context}: truncated");
+            for (key, value) in spec.info_names.iter().zip(&info) {
+                let theirs = expected.info.get(key).unwrap_or_else(|| {
+                    panic!(
+                        "{context}: Gymnasium has no info `{key}` (it has {:?})",
+                        expected.info.keys()
+                    )
+                });
+                assert!(
+                    close(*value, *theirs),
+                    "{context}: info {key} is {value}, Gymnasium has {theirs}"
+                );
+            }
+            compared += 1;
+        }
+    }
+    assert!(
+        fixture.episodes.len() >= 2 && compared >= 600,
+        "{env_id}: {compared} steps compared"
+    );
+}
+
+macro_rules! conformance_tests {
+    ($($test:ident: $id:literal,)*) => {
+        $(
+            #[test]
+            fn $test() {
+                replay($id);
+            }
+        )*
+    };
+}
+
+conformance_tests! {
+    humanoid_v5: "Humanoid-v5",
+    humanoid_v4: "Humanoid-v4",
+    half_cheetah_v5: "HalfCheetah-v5",
+    half_cheetah_v4: "HalfCheetah-v4",
+    hopper_v5: "Hopper-v5",
+    hopper_v4: "Hopper-v4",
+    walker2d_v5: "Walker2d-v5",
+    walker2d_v4: "Walker2d-v4",
+    ant_v5: "Ant-v5",
+    ant_v4: "Ant-v4",
+    swimmer_v5: "Swimmer-v5",
+    swimmer_v4: "Swimmer-v4",
+    reacher_v5: "Reacher-v5",
+    reacher_v4: "Reacher-v4",
+    inverted_pendulum_v5: "InvertedPendulum-v5",
+    inverted_pendulum_v4: "InvertedPendulum-v4",
+    inverted_double_pendulum_v5: "InvertedDoublePendulum-v5",
+    inverted_double_pendulum_v4: "InvertedDoublePendulum-v4",
+    humanoid_standup_v5: "HumanoidStandup-v5",
+    humanoid_standup_v4: "HumanoidStandup-v4",
+    pusher_v5: "Pusher-v5",
+}
