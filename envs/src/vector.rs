@@ -236,14 +236,13 @@ impl VecEnv {
                 .enumerate()
                 .try_for_each(step_copy)?,
             Some(pool) => {
-                // Give each worker one contiguous run of copies rather than one task per copy.
-                let per_worker = copies.len().div_ceil(pool.current_num_threads());
+                // One task per copy: a copy's step cost varies with its state (a fallen humanoid has more
+                // contacts), and work stealing evens that out across the workers.
                 pool.install(|| {
                     copies
                         .par_iter_mut()
                         .zip(actions.par_chunks(action_dim))
                         .enumerate()
-                        .with_min_len(per_worker)
                         .try_for_each(step_copy)
                 })?
             }

@@ -218,3 +218,69 @@ fn bad_input_gets_a_clear_error() {
     let zero_envs = error_of(&["bench", "cartpole", "--nr-envs", "0"]);
     assert!(zero_envs.contains("--nr-envs"), "{zero_envs}");
 }
+
+#[test]
+fn mujoco_info_shows_gymnasium_shapes() {
+    let v5: serde_json::Value = serde_json::from_str(&stdout(&["info", "humanoid"])).unwrap();
+    assert_eq!(v5["id"], "Humanoid-v5");
+    assert_eq!(v5["observation_space"]["shape"][0], 348);
+    assert_eq!(v5["action_space"]["shape"][0], 17);
+    let low: Vec<f32> = serde_json::from_value(v5["action_space"]["low"].clone()).unwrap();
+    let high: Vec<f32> = serde_json::from_value(v5["action_space"]["high"].clone()).unwrap();
+    assert!(low.iter().all(|&l| l == -0.4) && high.iter().all(|&h| h == 0.4));
+    let v4: serde_json::Value = serde_json::from_str(&stdout(&["info", "Humanoid-v4"])).unwrap();
+    assert_eq!(v4["observation_space"]["shape"][0], 376);
+    let listing = stdout(&["list"]);
+    assert_eq!(
+        listing.lines().filter(|l| l.ends_with("mujoco")).count(),
+        21,
+        "{listing}"
+    );
+}
+
+#[test]
+fn mujoco_trace_starts_from_qpos_and_qvel() {
+    // Hopper's default pose, standing still: the first observation is qpos[1:] and zero velocities.
+    let state = r#"{"qpos": [0, 1.25, 0, 0, 0, 0], "qvel": [0, 0, 0, 0, 0, 0]}"#;
+    let lines = json_lines(&stdout(&[
+        "trace",
+        "hopper",
+        "--seed",
+        "0",
+        "--init-state",
+        state,
+        "--random-actions",
+        "5",
+    ]));
+    assert_eq!(lines.len(), 6);
+    let start: Vec<f32> = serde_json::from_value(lines[0]["observation"].clone()).unwrap();
+    assert_eq!(
+        start,
+        [1.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    );
+    let info = lines[1]["info"].as_object().unwrap();
+    for key in [
+        "reward_forward",
+        "reward_ctrl",
+        "reward_survive",
+        "x_velocity",
+    ] {
+        assert!(info.contains_key(key), "{info:?}");
+    }
+}
+
+#[test]
+fn missing_mujoco_assets_name_the_setup_command() {
+    let output = std::process::Command::new(rlx_tests::binary("envs", "envs"))
+        .args(["info", "hopper"])
+        .env("RLX_MUJOCO_ASSETS", "/nonexistent/assets")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8(output.stderr).unwrap();
+    assert!(
+        stderr.contains("scripts/setup") && stderr.contains("hopper.xml"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -1,0 +1,63 @@
+//! The floor under `envs bench` for a MuJoCo env: the same model stepped with nothing but MuJoCo's own calls
+//! (random controls, `frame_skip` x `mj_step`), no observation, reward or contact-force pass. Episodes end
+//! like Humanoid-v5's (torso height outside (1, 2), or 1000 steps) and restart with Gymnasium's reset
+//! (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of states.
+//!
+//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000`
+
+use anyhow::{Context, Result};
+use envs::mujoco::Simulation;
+use rand::{Rng, SeedableRng};
+use std::time::Instant;
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let xml = args.first().map(String::as_str).unwrap_or("humanoid.xml");
+    let frame_skip: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(5);
+    let steps: usize = args
+        .get(2)
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(100_000);
+    let mut sim = Simulation::load(xml, frame_skip).context("loading the model")?;
+    sim.rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let ranges = sim.model.actuator_ctrlrange().to_vec();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let controls: Vec<f64> = (0..1024 * ranges.len())
+        .map(|i| {
+            let [low, high] = ranges[i % ranges.len()];
+            rng.random_range(low..high)
+        })
+        .collect();
+    let reset = |sim: &mut Simulation| {
+        sim.data.reset();
+        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.01);
+        let qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.01);
+        sim.set_state(&qpos, &qvel);
+    };
+    reset(&mut sim);
+    let (mut episode_steps, mut episodes) = (0, 0);
+    let start = Instant::now();
+    for step in 0..steps {
+        let batch = step % 1024;
+        sim.data
+            .ctrl_mut()
+            .copy_from_slice(&controls[batch * ranges.len()..(batch + 1) * ranges.len()]);
+        for _ in 0..frame_skip {
+            sim.data.step();
+        }
+        episode_steps += 1;
+        let z = sim.data.qpos()[2];
+        if !(1.0 < z && z < 2.0) || episode_steps == 1000 {
+            reset(&mut sim);
+            (episode_steps, episodes) = (0, episodes + 1);
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({"model": xml, "frame_skip": frame_skip, "env_steps": steps, "episodes": episodes,
+                           "seconds": seconds, "steps_per_second": steps as f64 / seconds})
+    );
+    Ok(())
+}
