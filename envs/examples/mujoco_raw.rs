@@ -31,8 +31,8 @@ fn main() -> Result<()> {
         .collect();
     let reset = |sim: &mut Simulation| {
         sim.data.reset();
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.01);
-        let qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.01);
+        let qpos = sim.qpos_with_uniform_noise(0.01);
+        let qvel = sim.qvel_with_uniform_noise(0.01);
         sim.set_state(&qpos, &qvel);
     };
     reset(&mut sim);

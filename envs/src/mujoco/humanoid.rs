@@ -32,8 +32,8 @@ fn body_observation_size(sim: &Simulation, version: Version) -> usize {
 }
 
 fn reset_body(sim: &mut Simulation) {
-    let qpos = sim.uniform_around(&sim.init_qpos.clone(), 1e-2);
-    let qvel = sim.uniform_around(&sim.init_qvel.clone(), 1e-2);
+    let qpos = sim.qpos_with_uniform_noise(1e-2);
+    let qvel = sim.qvel_with_uniform_noise(1e-2);
     sim.set_state(&qpos, &qvel);
 }
 

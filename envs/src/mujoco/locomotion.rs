@@ -35,8 +35,8 @@ impl Task for PlanarWalker {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 5e-3);
-        let qvel = sim.uniform_around(&sim.init_qvel.clone(), 5e-3);
+        let qpos = sim.qpos_with_uniform_noise(5e-3);
+        let qvel = sim.qvel_with_uniform_noise(5e-3);
         sim.set_state(&qpos, &qvel);
     }
 
@@ -171,8 +171,8 @@ impl Task for HalfCheetah {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.1);
-        let qvel = sim.normal_around(&sim.init_qvel.clone(), 0.1);
+        let qpos = sim.qpos_with_uniform_noise(0.1);
+        let qvel = sim.qvel_with_normal_noise(0.1);
         sim.set_state(&qpos, &qvel);
     }
 
@@ -244,8 +244,8 @@ impl Task for Swimmer {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.1);
-        let qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.1);
+        let qpos = sim.qpos_with_uniform_noise(0.1);
+        let qvel = sim.qvel_with_uniform_noise(0.1);
         sim.set_state(&qpos, &qvel);
     }
 

@@ -57,7 +57,7 @@ impl Task for Reacher {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let mut qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.1);
+        let mut qpos = sim.qpos_with_uniform_noise(0.1);
         // The target is uniform in the disc of radius 0.2, by rejection from the square.
         let goal = loop {
             let goal: [f64; 2] = [
@@ -70,7 +70,7 @@ impl Task for Reacher {
         };
         let nq = qpos.len();
         qpos[nq - 2..].copy_from_slice(&goal);
-        let mut qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.005);
+        let mut qvel = sim.qvel_with_uniform_noise(0.005);
         let nv = qvel.len();
         qvel[nv - 2..].fill(0.0);
         sim.set_state(&qpos, &qvel);
@@ -159,7 +159,7 @@ impl Task for Pusher {
         let nq = qpos.len();
         qpos[nq - 4..nq - 2].copy_from_slice(&object);
         qpos[nq - 2..].fill(0.0);
-        let mut qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.005);
+        let mut qvel = sim.qvel_with_uniform_noise(0.005);
         let nv = qvel.len();
         qvel[nv - 4..].fill(0.0);
         sim.set_state(&qpos, &qvel);

@@ -136,16 +136,29 @@ impl Simulation {
     }
 
     /// The default pose plus U(-scale, scale) noise per coordinate.
-    pub fn uniform_around(&mut self, init: &[f64], scale: f64) -> Vec<f64> {
-        init.iter()
-            .map(|x| x + self.rng.random_range(-scale..scale))
+    pub fn qpos_with_uniform_noise(&mut self, scale: f64) -> Vec<f64> {
+        let rng = &mut self.rng;
+        self.init_qpos
+            .iter()
+            .map(|x| x + rng.random_range(-scale..scale))
+            .collect()
+    }
+
+    /// The default velocity plus U(-scale, scale) noise per coordinate.
+    pub fn qvel_with_uniform_noise(&mut self, scale: f64) -> Vec<f64> {
+        let rng = &mut self.rng;
+        self.init_qvel
+            .iter()
+            .map(|x| x + rng.random_range(-scale..scale))
             .collect()
     }
 
     /// The default velocity plus scale * N(0, 1) noise per coordinate.
-    pub fn normal_around(&mut self, init: &[f64], scale: f64) -> Vec<f64> {
-        init.iter()
-            .map(|x| x + scale * self.rng.sample::<f64, _>(StandardNormal))
+    pub fn qvel_with_normal_noise(&mut self, scale: f64) -> Vec<f64> {
+        let rng = &mut self.rng;
+        self.init_qvel
+            .iter()
+            .map(|x| x + scale * rng.sample::<f64, _>(StandardNormal))
             .collect()
     }
 

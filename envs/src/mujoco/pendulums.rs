@@ -38,8 +38,8 @@ impl Task for InvertedPendulum {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.01);
-        let qvel = sim.uniform_around(&sim.init_qvel.clone(), 0.01);
+        let qpos = sim.qpos_with_uniform_noise(0.01);
+        let qvel = sim.qvel_with_uniform_noise(0.01);
         sim.set_state(&qpos, &qvel);
     }
 
@@ -110,8 +110,8 @@ impl Task for InvertedDoublePendulum {
     }
 
     fn reset_model(&mut self, sim: &mut Simulation) {
-        let qpos = sim.uniform_around(&sim.init_qpos.clone(), 0.1);
-        let qvel = sim.normal_around(&sim.init_qvel.clone(), 0.1);
+        let qpos = sim.qpos_with_uniform_noise(0.1);
+        let qvel = sim.qvel_with_normal_noise(0.1);
         sim.set_state(&qpos, &qvel);
     }
 
