@@ -5,6 +5,5 @@ fn main() {
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
-        println!("cargo::rustc-env=RLX_MUJOCO_LIB_DIR={dir}");
     }
 }

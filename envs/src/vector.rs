@@ -9,10 +9,10 @@ use crate::env::{Env, EnvSpec};
 use crate::registry;
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The environment flags every algorithm crate takes (`#[command(flatten)]` it into the crate's config).
-#[derive(clap::Args, Clone, Debug, Serialize)]
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize)]
 pub struct EnvArgs {
     /// Environment: a Gymnasium id (`Pendulum-v1`) or short name (`pendulum`); `envs list` shows them all.
     #[arg(long)]

@@ -23,7 +23,7 @@ pub use tensorboard::EventWriter;
 
 use crate::vector::EpisodeEnd;
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -40,7 +40,7 @@ fn default_run_name() -> String {
 }
 
 /// Where a run is logged and what it tracks (`#[command(flatten)]` it into an algorithm's config).
-#[derive(clap::Args, Clone, Debug, Serialize)]
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize)]
 pub struct RunArgs {
     /// Project folder under `runs/`.
     #[arg(long, default_value = "placeholder")]

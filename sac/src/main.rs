@@ -1,0 +1,312 @@
+//! `sac`: parse the config, make the env, build the agent, then train or test.
+//!
+//! `cargo run --release -p sac -- --env pendulum --total-timesteps 20000 --learning-starts 1000`
+
+mod checkpoint;
+mod config;
+mod networks;
+mod replay_buffer;
+mod sac;
+
+use anyhow::{bail, Context, Result};
+use clap::{CommandFactory, FromArgMatches};
+use config::{Config, Mode};
+use envs::logging::{log_line, Logger};
+use envs::{Space, SpaceKind};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use replay_buffer::{Batch, ReplayBuffer};
+use sac::Agent;
+use std::time::Instant;
+
+fn main() {
+    if let Err(error) = run() {
+        eprintln!("error: {error:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let matches = Config::command().get_matches();
+    let mut config = Config::from_arg_matches(&matches)?;
+    // Set before candle's first matmul: unset, candle re-reads /proc/cpuinfo on every matmul (10x slower).
+    std::env::set_var("RAYON_NUM_THREADS", config.threads.to_string());
+    std::env::set_var("CANDLE_NUM_THREADS", config.threads.to_string());
+    if let Some(dir) = &config.load_model {
+        let saved = checkpoint::read_info(dir)?;
+        config.hp =
+            checkpoint::merge_hyperparameters(&saved.hyperparameters, &config.hp, &matches)?;
+    }
+    match config.mode {
+        Mode::ShowConfig => {
+            println!("{}", serde_json::to_string_pretty(&config)?);
+            Ok(())
+        }
+        Mode::Train => train(&config),
+        Mode::Test => test(&config),
+    }
+}
+
+/// The env's action space as (low, high) per dimension; the policy acts in [-1, 1] and is rescaled.
+fn action_bounds(space: &Space, env_id: &str) -> Result<(Vec<f32>, Vec<f32>)> {
+    match space {
+        Space::Box { low, high, .. } if low.iter().chain(high).all(|b| b.is_finite()) => Ok((low.clone(), high.clone())),
+        _ => bail!("env `{env_id}` has an unbounded action space ({space}); sac needs finite bounds to rescale to"),
+    }
+}
+
+/// Maps policy actions in [-1, 1] to the env's [low, high].
+fn rescale(actions: &[f32], (low, high): &(Vec<f32>, Vec<f32>), out: &mut [f32]) {
+    let dim = low.len();
+    for (i, (a, o)) in actions.iter().zip(out.iter_mut()).enumerate() {
+        let (lo, hi) = (low[i % dim], high[i % dim]);
+        *o = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+    }
+}
+
+/// Builds the agent, from `--load-model` if given (checking it fits the env).
+fn make_agent(
+    config: &Config,
+    env_id: &str,
+    obs_dim: usize,
+    action_dim: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Agent> {
+    let agent = Agent::new(&config.hp, obs_dim, action_dim, rng)?;
+    if let Some(dir) = &config.load_model {
+        let info = checkpoint::read_info(dir)?;
+        if (info.obs_dim, info.action_dim) != (obs_dim, action_dim) {
+            bail!(
+                "the model in {} was trained on `{}` ({} observations, {} actions); `{env_id}` has {obs_dim} and {action_dim}",
+                dir.display(),
+                info.env_id,
+                info.obs_dim,
+                info.action_dim
+            );
+        }
+        checkpoint::load_weights(dir, &agent)?;
+        log_line(&format!(
+            "loaded model {} (trained on {} for {} steps)",
+            dir.display(),
+            info.env_id,
+            info.global_step
+        ));
+    }
+    Ok(agent)
+}
+
+fn train(config: &Config) -> Result<()> {
+    let hp = &config.hp;
+    let mut vec_env = config.env.make_vec(config.seed)?;
+    let spec = vec_env.spec().clone();
+    envs::require_action_space(&spec, SpaceKind::Continuous, "sac")?;
+    let bounds = action_bounds(&spec.action_space, &spec.id)?;
+    let (obs_dim, action_dim, nr_envs) = (
+        spec.observation_space.flat_dim(),
+        spec.action_space.flat_dim(),
+        vec_env.nr_envs(),
+    );
+    if hp.batch_size == 0 || hp.buffer_size < hp.batch_size {
+        bail!(
+            "--buffer-size ({}) must hold at least one batch (--batch-size {})",
+            hp.buffer_size,
+            hp.batch_size
+        );
+    }
+
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut agent = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)?;
+    let mut buffer = ReplayBuffer::new(hp.buffer_size as usize, obs_dim, action_dim);
+    let mut batch = Batch::default();
+    let mut logger = Logger::create(&config.run, config, hp.total_timesteps)?;
+    let models = logger.run_dir().join("models");
+    let mut eval_env = envs::make(&config.env.env)?;
+
+    let mut observations = vec_env.reset()?.to_vec();
+    let mut policy_actions = vec![0.0f32; nr_envs * action_dim];
+    let mut env_actions = vec![0.0f32; nr_envs * action_dim];
+    let (mut global_step, mut nr_updates) = (0u64, 0u64);
+    let mut best_recent_return = f64::NEG_INFINITY;
+    let mut next_log = hp.logging_frequency;
+    let mut next_latest = config.save_latest_frequency;
+    let mut next_eval = u64::try_from(hp.evaluation_frequency).unwrap_or(u64::MAX);
+    let (mut acting_time, mut optimizing_time) = (0.0, 0.0);
+
+    while global_step < hp.total_timesteps {
+        // Act: uniform random actions until learning starts, then samples of the policy.
+        let started = Instant::now();
+        let learning = global_step >= hp.learning_starts;
+        if learning {
+            policy_actions = agent.act(&observations, obs_dim, &mut rng)?;
+        } else {
+            policy_actions
+                .iter_mut()
+                .for_each(|a| *a = rng.random_range(-1.0..=1.0));
+        }
+        rescale(&policy_actions, &bounds, &mut env_actions);
+        let step = vec_env.step(&env_actions)?;
+        global_step += nr_envs as u64;
+
+        // Store: the true next observation, so a truncated episode bootstraps from where it really ended.
+        for i in 0..nr_envs {
+            buffer.push(
+                &observations[i * obs_dim..(i + 1) * obs_dim],
+                &policy_actions[i * action_dim..(i + 1) * action_dim],
+                step.rewards[i],
+                &step.final_observations[i * obs_dim..(i + 1) * obs_dim],
+                step.terminated[i],
+            );
+        }
+        for (name, value) in spec
+            .info_names
+            .iter()
+            .zip(step.infos.chunks(spec.info_names.len().max(1)).flatten())
+        {
+            logger.add(&format!("env_info/{name}"), *value);
+        }
+        logger.add_episodes(&step.episodes);
+        let episodes_ended = !step.episodes.is_empty();
+        observations.copy_from_slice(&step.observations);
+        acting_time += started.elapsed().as_secs_f64();
+
+        // Learn: one update per vector step once the warm-up is over.
+        if learning {
+            let started = Instant::now();
+            if hp.anneal_learning_rate {
+                agent.set_learning_rate(
+                    hp.learning_rate * (1.0 - global_step as f64 / hp.total_timesteps as f64),
+                );
+            }
+            buffer.sample(hp.batch_size as usize, &mut rng, &mut batch);
+            let metrics = agent.update(&batch, obs_dim, &mut rng)?;
+            nr_updates += 1;
+            for (name, value) in [
+                ("loss/q_loss", metrics.q_loss),
+                ("loss/policy_loss", metrics.policy_loss),
+                ("loss/entropy_loss", metrics.entropy_loss),
+            ] {
+                if !value.is_finite() {
+                    bail!("{name} is {value} at step {global_step}: training diverged; the last saved models stay in {}", models.display());
+                }
+                logger.add(name, value);
+            }
+            logger.add("entropy/entropy", metrics.entropy);
+            logger.add("entropy/alpha", metrics.alpha);
+            logger.add("q_value/q_value", metrics.q_value);
+            logger.add("gradients/policy_grad_norm", metrics.policy_grad_norm);
+            logger.add("gradients/critic_grad_norm", metrics.critic_grad_norm);
+            logger.add("gradients/entropy_grad_norm", metrics.entropy_grad_norm);
+            optimizing_time += started.elapsed().as_secs_f64();
+        }
+
+        // Save: the best model by the mean return of the last 100 episodes, and the latest periodically.
+        let info = |global_step| checkpoint::ModelInfo {
+            env_id: spec.id.clone(),
+            obs_dim,
+            action_dim,
+            global_step,
+            hyperparameters: hp.clone(),
+        };
+        if config.save_model && learning && episodes_ended {
+            if let Some(recent) = logger.recent_return() {
+                if recent > best_recent_return {
+                    best_recent_return = recent;
+                    checkpoint::save(&models.join("best"), &agent, &info(global_step))?;
+                }
+            }
+        }
+        if config.save_model && (global_step >= next_latest || global_step >= hp.total_timesteps) {
+            checkpoint::save(&models.join("latest"), &agent, &info(global_step))?;
+            next_latest += config.save_latest_frequency;
+        }
+
+        // Evaluate and log.
+        if global_step >= next_eval {
+            let started = Instant::now();
+            let returns = evaluate(
+                &agent,
+                eval_env.as_mut(),
+                hp.evaluation_episodes,
+                config.seed + 1_000_000,
+            )?;
+            logger.add("eval/episode_return", mean(&returns));
+            logger.add("time/evaluating_time", started.elapsed().as_secs_f64());
+            next_eval += hp.evaluation_frequency as u64;
+        }
+        if global_step >= next_log || global_step >= hp.total_timesteps {
+            logger.add("steps/nr_updates", nr_updates as f64);
+            logger.add("time/acting_time", acting_time);
+            logger.add("time/optimizing_time", optimizing_time);
+            logger.add("lr/learning_rate", agent.policy_optimizer.learning_rate);
+            logger.write(global_step)?;
+            (acting_time, optimizing_time) = (0.0, 0.0);
+            next_log += hp.logging_frequency;
+        }
+    }
+    log_line(&format!(
+        "done: {global_step} steps, {nr_updates} updates; run folder {}",
+        logger.run_dir().display()
+    ));
+    Ok(())
+}
+
+/// Undiscounted returns of `episodes` deterministic episodes (tanh of the policy mean).
+fn evaluate(agent: &Agent, env: &mut dyn envs::Env, episodes: u64, seed: u64) -> Result<Vec<f64>> {
+    let spec = env.spec().clone();
+    let bounds = action_bounds(&spec.action_space, &spec.id)?;
+    let obs_dim = spec.observation_space.flat_dim();
+    let mut observation = vec![0.0; obs_dim];
+    let mut info = vec![0.0; spec.info_names.len()];
+    let mut env_action = vec![0.0; spec.action_space.flat_dim()];
+    let mut returns = Vec::new();
+    for episode in 0..episodes {
+        env.reset(Some(seed + episode), &mut observation)?;
+        let mut episode_return = 0.0;
+        loop {
+            let action = agent.act_deterministic(&observation, obs_dim)?;
+            rescale(&action, &bounds, &mut env_action);
+            let step = env.step(&env_action, &mut observation, &mut info)?;
+            episode_return += step.reward;
+            if step.done() {
+                break;
+            }
+        }
+        returns.push(episode_return);
+    }
+    Ok(returns)
+}
+
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len().max(1) as f64
+}
+
+/// `--mode test`: deterministic episodes of a loaded model, `Episode i - Return: x` each, then the summary.
+fn test(config: &Config) -> Result<()> {
+    let Some(dir) = &config.load_model else {
+        bail!(
+            "--mode test needs --load-model PATH (a models/best or models/latest folder of a run)"
+        );
+    };
+    if config.save_model || config.run.track_tb {
+        bail!("--mode test writes nothing: drop --save-model and --track-tb");
+    }
+    let mut env = envs::make(&config.env.env)?;
+    let spec = env.spec().clone();
+    envs::require_action_space(&spec, SpaceKind::Continuous, "sac")?;
+    let (obs_dim, action_dim) = (
+        spec.observation_space.flat_dim(),
+        spec.action_space.flat_dim(),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let agent = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)
+        .with_context(|| format!("loading {}", dir.display()))?;
+    let returns = evaluate(&agent, env.as_mut(), config.nr_test_episodes, config.seed)?;
+    for (i, r) in returns.iter().enumerate() {
+        println!("Episode {} - Return: {r}", i + 1);
+    }
+    let m = mean(&returns);
+    let std =
+        (returns.iter().map(|r| (r - m).powi(2)).sum::<f64>() / returns.len().max(1) as f64).sqrt();
+    println!("Mean return over {} episodes: {m} +- {std}", returns.len());
+    Ok(())
+}
