@@ -4,7 +4,9 @@
 
 mod checkpoint;
 mod config;
+mod fused_linear;
 mod networks;
+mod optimizer;
 mod replay_buffer;
 mod sac;
 
@@ -18,6 +20,10 @@ use rand_chacha::ChaCha8Rng;
 use replay_buffer::{Batch, ReplayBuffer};
 use sac::Agent;
 use std::time::Instant;
+
+// Many short-lived tensors per update: mimalloc serves them faster than glibc's malloc.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
     if let Err(error) = run() {

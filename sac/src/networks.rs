@@ -2,6 +2,7 @@
 //! passes. Weights are candle `Var`s; a network is a list of them in a fixed order, which is also the
 //! order the optimiser and the checkpoint use.
 
+use crate::fused_linear::FusedLinear;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
 use rand::Rng;
@@ -34,14 +35,16 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(self.weight.as_tensor())?
-            .broadcast_add(self.bias.as_tensor())?)
+        Ok(x.apply_op3(self.weight.as_tensor(), self.bias.as_tensor(), FusedLinear)?)
     }
 
     /// The same layer with its weights cut from the autograd graph: gradients flow to `x` only.
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(&self.weight.as_tensor().detach())?
-            .broadcast_add(&self.bias.as_tensor().detach())?)
+        let (weight, bias) = (
+            self.weight.as_tensor().detach(),
+            self.bias.as_tensor().detach(),
+        );
+        Ok(x.apply_op3(&weight, &bias, FusedLinear)?)
     }
 
     fn vars(&self) -> [&Var; 2] {

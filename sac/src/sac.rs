@@ -3,83 +3,13 @@
 
 use crate::config::Hyperparameters;
 use crate::networks::{batch, Critic, Policy};
+use crate::optimizer::{polyak_update, Adam};
 use crate::replay_buffer::Batch;
 use anyhow::Result;
-use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-
-/// Adam (Kingma & Ba 2015) exactly as PyTorch's default `torch.optim.Adam`: no weight decay (candle-nn's
-/// `ParamsAdamW::default()` has 0.01), and its moments are ours to checkpoint.
-pub struct Adam {
-    pub learning_rate: f64,
-    beta1: f64,
-    beta2: f64,
-    eps: f64,
-    pub steps: u64,
-    params: Vec<Var>,
-    pub first_moments: Vec<Tensor>,
-    pub second_moments: Vec<Tensor>,
-}
-
-impl Adam {
-    pub fn new(params: Vec<Var>, learning_rate: f64) -> Result<Adam> {
-        let zeros = |p: &Var| p.as_tensor().zeros_like();
-        Ok(Adam {
-            learning_rate,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            steps: 0,
-            first_moments: params
-                .iter()
-                .map(zeros)
-                .collect::<candle_core::Result<_>>()?,
-            second_moments: params
-                .iter()
-                .map(zeros)
-                .collect::<candle_core::Result<_>>()?,
-            params,
-        })
-    }
-
-    /// One step on the gradients of `loss`; returns the gradient's global L2 norm (for logging).
-    pub fn minimize(&mut self, loss: &Tensor) -> Result<f64> {
-        let grads = loss.backward()?;
-        let norm = self.step(&grads)?;
-        Ok(norm)
-    }
-
-    fn step(&mut self, grads: &GradStore) -> Result<f64> {
-        self.steps += 1;
-        let t = self.steps as i32;
-        let bias_correction1 = 1.0 - self.beta1.powi(t);
-        let bias_correction2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
-        let mut squared_norm = 0.0;
-        for ((param, m), v) in self
-            .params
-            .iter()
-            .zip(&mut self.first_moments)
-            .zip(&mut self.second_moments)
-        {
-            let Some(grad) = grads.get(param) else {
-                continue;
-            };
-            // Detached, or each moment would keep the previous step's graph alive (memory grows without bound).
-            let grad = grad.detach();
-            let grad = &grad;
-            squared_norm += grad.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            *m = ((&*m * self.beta1)? + (grad * (1.0 - self.beta1))?)?.detach();
-            *v = ((&*v * self.beta2)? + (grad.sqr()? * (1.0 - self.beta2))?)?.detach();
-            let denominator = ((v.sqrt()? / bias_correction2_sqrt)? + self.eps)?;
-            let update = ((&*m / denominator)? * (self.learning_rate / bias_correction1))?;
-            param.set(&(param.as_tensor() - update)?)?;
-        }
-        Ok(squared_norm.sqrt())
-    }
-}
 
 /// Scalars of one update, for logging.
 #[derive(Clone, Copy, Debug, Default)]
@@ -138,9 +68,9 @@ impl Agent {
         let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &device)?)?;
         let critic_vars = critics.iter().flat_map(Critic::vars).collect();
         Ok(Agent {
-            policy_optimizer: Adam::new(policy.vars(), hp.learning_rate)?,
-            critic_optimizer: Adam::new(critic_vars, hp.learning_rate)?,
-            alpha_optimizer: Adam::new(vec![log_alpha.clone()], hp.learning_rate)?,
+            policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
+            critic_optimizer: Adam::new(critic_vars, hp.learning_rate),
+            alpha_optimizer: Adam::new(vec![log_alpha.clone()], hp.learning_rate),
             policy,
             critics,
             target_critics,
@@ -276,9 +206,7 @@ impl Agent {
     /// Polyak averaging: target <- (1 - tau) target + tau critic.
     fn update_targets(&mut self) -> Result<()> {
         for (target, critic) in self.target_critics.iter().zip(&self.critics) {
-            for (t, c) in target.vars().iter().zip(critic.vars()) {
-                t.set(&((t.as_tensor() * (1.0 - self.tau))? + (c.as_tensor() * self.tau)?)?)?;
-            }
+            polyak_update(&target.vars(), &critic.vars(), self.tau)?;
         }
         Ok(())
     }
