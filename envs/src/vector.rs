@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 #[derive(clap::Args, Clone, Debug, Serialize, Deserialize)]
 pub struct EnvArgs {
     /// Environment: a Gymnasium id (`Pendulum-v1`) or short name (`pendulum`); `envs list` shows them all.
-    #[arg(long)]
+    /// The default is RL-X's benchmark task, in Gymnasium's current version.
+    #[arg(long, default_value = "humanoid")]
     pub env: String,
     /// Number of environment copies stepped in parallel.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]

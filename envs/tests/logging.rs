@@ -133,3 +133,32 @@ fn tensorboard_reads_back_every_scalar() {
     assert_eq!(scalars.len(), 15, "{scalars:?}");
     std::fs::remove_dir_all(&runs).unwrap();
 }
+
+#[test]
+fn a_resumed_run_keeps_rows_up_to_its_checkpoint_and_appends() {
+    let runs = temp_runs_dir("resume");
+    let args = run_args(&runs, false);
+    let mut logger = Logger::create(&args, &serde_json::json!({}), 3000).unwrap();
+    log_three_steps(&mut logger);
+    drop(logger);
+    let again = Logger::create(&args, &serde_json::json!({}), 3000)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(again.contains("already holds a run"), "{again}");
+
+    // A checkpoint at step 2000: the row of step 3000 is logged again by the resumed process.
+    let mut resumed = Logger::resume(&args, 4000, 2000, 1).unwrap();
+    assert_eq!(resumed.nr_episodes(), 1);
+    resumed.add("loss/q_loss", 0.125);
+    resumed.write(3000).unwrap();
+    let csv = std::fs::read_to_string(runs.join("proj/exp/run1/progress.csv")).unwrap();
+    let steps: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(steps, ["1000", "2000", "3000"], "{csv}");
+    assert!(csv.lines().last().unwrap().contains("0.125"), "{csv}");
+    std::fs::remove_dir_all(&runs).unwrap();
+}

@@ -108,3 +108,158 @@ pub fn merge_hyperparameters(
     }
     Ok(serde_json::from_value(merged)?)
 }
+
+/// What `--resume` needs besides the weights: counters and the random generator's position.
+#[derive(Serialize, Deserialize)]
+pub struct TrainingState {
+    pub global_step: u64,
+    pub nr_updates: u64,
+    pub nr_episodes: u64,
+    pub best_recent_return: f64,
+    pub rng_seed: [u8; 32],
+    pub rng_stream: u64,
+    /// ChaCha's position in its stream (a u128, as text: JSON numbers stop at 2^53).
+    pub rng_word_pos: String,
+    pub optimizer_steps: [u64; 3],
+    pub replay_buffer_next: Option<usize>,
+}
+
+const OPTIMIZER: &str = "optimizer.safetensors";
+const STATE: &str = "training_state.json";
+const REPLAY_BUFFER: &str = "replay_buffer.safetensors";
+
+impl TrainingState {
+    pub fn capture(rng: &rand_chacha::ChaCha8Rng) -> ([u8; 32], u64, String) {
+        (
+            rng.get_seed(),
+            rng.get_stream(),
+            rng.get_word_pos().to_string(),
+        )
+    }
+
+    pub fn rng(&self) -> Result<rand_chacha::ChaCha8Rng> {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::from_seed(self.rng_seed);
+        rng.set_stream(self.rng_stream);
+        rng.set_word_pos(
+            self.rng_word_pos
+                .parse()
+                .context("rng_word_pos of the training state")?,
+        );
+        Ok(rng)
+    }
+}
+
+fn optimizers(agent: &mut Agent) -> [(&'static str, &mut crate::optimizer::Adam); 3] {
+    [
+        ("policy_optimizer", &mut agent.policy_optimizer),
+        ("critic_optimizer", &mut agent.critic_optimizer),
+        ("alpha_optimizer", &mut agent.alpha_optimizer),
+    ]
+}
+
+/// The latest checkpoint: the model, plus Adam's moments, the training state and (optionally) the buffer.
+pub fn save_latest(
+    dir: &Path,
+    agent: &mut Agent,
+    info: &ModelInfo,
+    state: &TrainingState,
+    buffer: Option<&crate::replay_buffer::ReplayBuffer>,
+) -> Result<()> {
+    save(dir, agent, info)?;
+    let device = candle_core::Device::Cpu;
+    let mut tensors = HashMap::new();
+    for (name, optimizer) in optimizers(agent) {
+        for (i, (m, v)) in optimizer
+            .first_moments
+            .iter()
+            .zip(&optimizer.second_moments)
+            .enumerate()
+        {
+            tensors.insert(
+                format!("{name}.m.{i}"),
+                Tensor::from_slice(m, m.len(), &device)?,
+            );
+            tensors.insert(
+                format!("{name}.v.{i}"),
+                Tensor::from_slice(v, v.len(), &device)?,
+            );
+        }
+    }
+    write_atomically(dir, OPTIMIZER, |path| {
+        Ok(candle_core::safetensors::save(&tensors, path)?)
+    })?;
+    if let Some(buffer) = buffer {
+        let mut tensors = HashMap::new();
+        for array in buffer.to_arrays() {
+            let rows = array.values.len() / array.width;
+            let tensor = Tensor::from_slice(array.values, (rows, array.width), &device)?;
+            tensors.insert(array.name.to_string(), tensor);
+        }
+        write_atomically(dir, REPLAY_BUFFER, |path| {
+            Ok(candle_core::safetensors::save(&tensors, path)?)
+        })?;
+    }
+    let text = serde_json::to_string_pretty(state)? + "\n";
+    write_atomically(dir, STATE, |path| Ok(std::fs::write(path, &text)?))
+}
+
+/// Writes `name` in `dir` through a temporary file, so a kill mid-write leaves the previous version.
+fn write_atomically(dir: &Path, name: &str, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = dir.join(format!("{name}.tmp"));
+    write(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, dir.join(name))?;
+    Ok(())
+}
+
+/// Restores what [`save_latest`] wrote into a freshly built agent (and buffer); returns the state.
+pub fn load_latest(
+    dir: &Path,
+    agent: &mut Agent,
+    buffer: &mut crate::replay_buffer::ReplayBuffer,
+) -> Result<TrainingState> {
+    let state_path = dir.join(STATE);
+    let text = std::fs::read_to_string(&state_path)
+        .with_context(|| format!("{} has no training state to resume from", dir.display()))?;
+    let state: TrainingState =
+        serde_json::from_str(&text).with_context(|| format!("reading {}", state_path.display()))?;
+    load_weights(dir, agent)?;
+    let saved = candle_core::safetensors::load(dir.join(OPTIMIZER), &candle_core::Device::Cpu)
+        .with_context(|| format!("reading {}", dir.join(OPTIMIZER).display()))?;
+    for ((name, optimizer), steps) in optimizers(agent).into_iter().zip(state.optimizer_steps) {
+        optimizer.steps = steps;
+        for (i, (m, v)) in optimizer
+            .first_moments
+            .iter_mut()
+            .zip(&mut optimizer.second_moments)
+            .enumerate()
+        {
+            for (moment, kind) in [(m, "m"), (v, "v")] {
+                let key = format!("{name}.{kind}.{i}");
+                let Some(tensor) = saved.get(&key) else {
+                    bail!("{OPTIMIZER} has no `{key}`")
+                };
+                let values: Vec<f32> = tensor.to_vec1()?;
+                if values.len() != moment.len() {
+                    bail!(
+                        "{OPTIMIZER}: `{key}` has {} values, the network needs {}",
+                        values.len(),
+                        moment.len()
+                    );
+                }
+                moment.copy_from_slice(&values);
+            }
+        }
+    }
+    if let Some(next) = state.replay_buffer_next {
+        let saved =
+            candle_core::safetensors::load(dir.join(REPLAY_BUFFER), &candle_core::Device::Cpu)
+                .with_context(|| format!("reading {}", dir.join(REPLAY_BUFFER).display()))?;
+        let arrays = saved
+            .iter()
+            .map(|(name, t)| Ok((name.as_str(), t.flatten_all()?.to_vec1::<f32>()?)))
+            .collect::<Result<Vec<_>>>()?;
+        buffer.restore(&arrays, next)?;
+    }
+    Ok(state)
+}

@@ -36,6 +36,13 @@ pub struct Config {
     /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
     #[arg(long)]
     pub load_model: Option<PathBuf>,
+    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
+    /// Adam moments, step counters and random state (and the replay buffer, if it was saved).
+    #[arg(long, conflicts_with = "load_model")]
+    pub resume: Option<PathBuf>,
+    /// Also save the replay buffer with `models/latest`, so `--resume` continues with the same data.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_replay_buffer: bool,
     /// Deterministic episodes that `--mode test` runs.
     #[arg(long, default_value_t = 10)]
     pub nr_test_episodes: u64,

@@ -43,6 +43,9 @@ fn run() -> Result<()> {
         config.hp =
             checkpoint::merge_hyperparameters(&saved.hyperparameters, &config.hp, &matches)?;
     }
+    if let Some(run_dir) = config.resume.clone() {
+        config = resumed_config(&run_dir, &config, &matches)?;
+    }
     match config.mode {
         Mode::ShowConfig => {
             println!("{}", serde_json::to_string_pretty(&config)?);
@@ -51,6 +54,47 @@ fn run() -> Result<()> {
         Mode::Train => train(&config),
         Mode::Test => test(&config),
     }
+}
+
+/// The configuration of the run in `run_dir`, with hyperparameters given on this command line applied on
+/// top (so `--total-timesteps` can extend a run), logging back into that same folder.
+fn resumed_config(
+    run_dir: &std::path::Path,
+    current: &Config,
+    matches: &clap::ArgMatches,
+) -> Result<Config> {
+    let path = run_dir.join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{} is not a run folder (no config.json)", run_dir.display()))?;
+    let saved: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))?;
+    let mut config: Config = serde_json::from_value(saved["config"].clone())
+        .with_context(|| format!("reading {}", path.display()))?;
+    config.hp = checkpoint::merge_hyperparameters(&config.hp, &current.hp, matches)?;
+    let names: Vec<String> = run_dir
+        .iter()
+        .map(|c| c.to_string_lossy().into_owned())
+        .collect();
+    let [.., project, exp, run] = names.as_slice() else {
+        bail!(
+            "{} is not of the form <runs>/<project>/<experiment>/<run>",
+            run_dir.display()
+        );
+    };
+    config.run.runs_dir = run_dir
+        .parent()
+        .and_then(|p| p.parent())
+        .and_then(|p| p.parent())
+        .unwrap_or(std::path::Path::new("."))
+        .to_path_buf();
+    (
+        config.run.project_name,
+        config.run.exp_name,
+        config.run.run_name,
+    ) = (project.clone(), exp.clone(), run.clone());
+    config.resume = Some(run_dir.to_path_buf());
+    config.mode = Mode::Train;
+    Ok(config)
 }
 
 /// The env's action space as (low, high) per dimension; the policy acts in [-1, 1] and is rescaled.
@@ -124,18 +168,50 @@ fn train(config: &Config) -> Result<()> {
     let mut agent = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)?;
     let mut buffer = ReplayBuffer::new(hp.buffer_size as usize, obs_dim, action_dim);
     let mut batch = Batch::default();
-    let mut logger = Logger::create(&config.run, config, hp.total_timesteps)?;
+    let (mut global_step, mut nr_updates) = (0u64, 0u64);
+    let mut best_recent_return = f64::NEG_INFINITY;
+    let mut logger = match &config.resume {
+        None => Logger::create(&config.run, config, hp.total_timesteps)?,
+        Some(run_dir) => {
+            let latest = run_dir.join("models/latest");
+            let state = checkpoint::load_latest(&latest, &mut agent, &mut buffer)?;
+            (global_step, nr_updates, best_recent_return) = (
+                state.global_step,
+                state.nr_updates,
+                state.best_recent_return,
+            );
+            rng = state.rng()?;
+            // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
+            vec_env = config.env.make_vec(config.seed + global_step)?;
+            log_line(&format!(
+                "resumed from {} at step {global_step} ({nr_updates} updates, replay buffer {})",
+                latest.display(),
+                if state.replay_buffer_next.is_some() {
+                    format!("restored with {} transitions", buffer.len())
+                } else {
+                    "empty: it refills before updates resume".into()
+                }
+            ));
+            Logger::resume(
+                &config.run,
+                hp.total_timesteps,
+                global_step,
+                state.nr_episodes,
+            )?
+        }
+    };
     let models = logger.run_dir().join("models");
     let mut eval_env = envs::make(&config.env.env)?;
 
     let mut observations = vec_env.reset()?.to_vec();
     let mut policy_actions = vec![0.0f32; nr_envs * action_dim];
     let mut env_actions = vec![0.0f32; nr_envs * action_dim];
-    let (mut global_step, mut nr_updates) = (0u64, 0u64);
-    let mut best_recent_return = f64::NEG_INFINITY;
-    let mut next_log = hp.logging_frequency;
-    let mut next_latest = config.save_latest_frequency;
-    let mut next_eval = u64::try_from(hp.evaluation_frequency).unwrap_or(u64::MAX);
+    let next_multiple = |frequency: u64| (global_step / frequency.max(1) + 1) * frequency.max(1);
+    let mut next_log = next_multiple(hp.logging_frequency);
+    let mut next_latest = next_multiple(config.save_latest_frequency);
+    let mut next_eval = u64::try_from(hp.evaluation_frequency)
+        .map(next_multiple)
+        .unwrap_or(u64::MAX);
     let (mut acting_time, mut optimizing_time) = (0.0, 0.0);
 
     while global_step < hp.total_timesteps {
@@ -175,8 +251,8 @@ fn train(config: &Config) -> Result<()> {
         observations.copy_from_slice(&step.observations);
         acting_time += started.elapsed().as_secs_f64();
 
-        // Learn: one update per vector step once the warm-up is over.
-        if learning {
+        // Learn: one update per vector step once the warm-up is over (and the buffer holds a batch).
+        if learning && buffer.len() >= hp.batch_size as usize {
             let started = Instant::now();
             if hp.anneal_learning_rate {
                 agent.set_learning_rate(
@@ -222,7 +298,30 @@ fn train(config: &Config) -> Result<()> {
             }
         }
         if config.save_model && (global_step >= next_latest || global_step >= hp.total_timesteps) {
-            checkpoint::save(&models.join("latest"), &agent, &info(global_step))?;
+            let (rng_seed, rng_stream, rng_word_pos) = checkpoint::TrainingState::capture(&rng);
+            let state = checkpoint::TrainingState {
+                global_step,
+                nr_updates,
+                nr_episodes: logger.nr_episodes(),
+                best_recent_return,
+                rng_seed,
+                rng_stream,
+                rng_word_pos,
+                optimizer_steps: [
+                    agent.policy_optimizer.steps,
+                    agent.critic_optimizer.steps,
+                    agent.alpha_optimizer.steps,
+                ],
+                replay_buffer_next: config.save_replay_buffer.then(|| buffer.write_position()),
+            };
+            let saved_buffer = config.save_replay_buffer.then_some(&buffer);
+            checkpoint::save_latest(
+                &models.join("latest"),
+                &mut agent,
+                &info(global_step),
+                &state,
+                saved_buffer,
+            )?;
             next_latest += config.save_latest_frequency;
         }
 

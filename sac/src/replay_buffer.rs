@@ -19,6 +19,13 @@ pub struct ReplayBuffer {
     next: usize,
 }
 
+/// One field of all stored transitions, `width` values per transition.
+pub struct SavedArray<'a> {
+    pub name: &'static str,
+    pub values: &'a [f32],
+    pub width: usize,
+}
+
 /// A sampled batch, reusing its buffers between samples.
 #[derive(Default)]
 pub struct Batch {
@@ -65,6 +72,58 @@ impl ReplayBuffer {
         self.len = (self.len + 1).min(self.capacity);
     }
 
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// The stored transitions as named (rows, width) arrays, for checkpoints.
+    pub fn to_arrays(&self) -> Vec<SavedArray<'_>> {
+        let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
+        let array = |name, values, width| SavedArray {
+            name,
+            values,
+            width,
+        };
+        vec![
+            array("observations", &self.observations[..n * o], o),
+            array("next_observations", &self.next_observations[..n * o], o),
+            array("actions", &self.actions[..n * a], a),
+            array("rewards", &self.rewards[..n], 1),
+            array("terminations", &self.terminations[..n], 1),
+        ]
+    }
+
+    /// Where the next transition will be written.
+    pub fn write_position(&self) -> usize {
+        self.next
+    }
+
+    /// Refills the buffer from [`Self::to_arrays`]'s output.
+    pub fn restore(&mut self, arrays: &[(&str, Vec<f32>)], next: usize) -> anyhow::Result<()> {
+        let mut len = None;
+        for (name, values) in arrays {
+            let (target, width) = match *name {
+                "observations" => (&mut self.observations, self.obs_dim),
+                "next_observations" => (&mut self.next_observations, self.obs_dim),
+                "actions" => (&mut self.actions, self.action_dim),
+                "rewards" => (&mut self.rewards, 1),
+                "terminations" => (&mut self.terminations, 1),
+                other => anyhow::bail!("unknown replay buffer array `{other}`"),
+            };
+            let n = values.len() / width.max(1);
+            if n > self.capacity || *len.get_or_insert(n) != n {
+                anyhow::bail!(
+                    "saved replay buffer does not fit --buffer-size {}",
+                    self.capacity
+                );
+            }
+            target[..values.len()].copy_from_slice(values);
+        }
+        self.len = len.unwrap_or(0);
+        self.next = next % self.capacity;
+        Ok(())
+    }
+
     /// Fills `batch` with `size` transitions drawn uniformly (with replacement).
     pub fn sample(&self, size: usize, rng: &mut ChaCha8Rng, batch: &mut Batch) {
         let (o, a) = (self.obs_dim, self.action_dim);
@@ -102,7 +161,7 @@ mod tests {
             let value = t as f32;
             buffer.push(&[value], &[value], value, &[value + 0.5], t == 4);
         }
-        assert_eq!(buffer.len, 3);
+        assert_eq!(buffer.len(), 3);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let mut batch = Batch::default();
         buffer.sample(200, &mut rng, &mut batch);

@@ -243,3 +243,97 @@ fn bad_input_is_refused_clearly() {
     let no_model = error_of(&["--env", "pendulum", "--mode", "test"]);
     assert!(no_model.contains("--load-model"), "{no_model}");
 }
+
+#[test]
+fn a_killed_run_resumes_from_its_latest_checkpoint() {
+    let runs = runs_dir("resume");
+    let run_dir = runs.join("placeholder/placeholder/run");
+    let mut child = Command::new(binary("sac", "sac"))
+        .args([
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--run-name",
+            "run",
+            "--env",
+            "pendulum",
+            "--seed",
+            "3",
+            "--total-timesteps",
+            "6000",
+            "--learning-starts",
+            "1000",
+            "--nr-hidden-units",
+            "32",
+            "--logging-frequency",
+            "500",
+            "--save-model",
+            "--save-latest-frequency",
+            "1000",
+            "--save-replay-buffer",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait for a checkpoint past the warm-up, then SIGKILL: no chance to clean up.
+    let state_path = run_dir.join("models/latest/training_state.json");
+    let started = std::time::Instant::now();
+    let checkpoint_step = loop {
+        let step = std::fs::read_to_string(&state_path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["global_step"].as_u64());
+        match step {
+            Some(step) if step >= 2000 => break step,
+            _ if started.elapsed().as_secs() > 120 => {
+                panic!("no checkpoint past step 2000 within 2 minutes")
+            }
+            _ => std::thread::sleep(std::time::Duration::from_millis(20)),
+        }
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        checkpoint_step < 6000,
+        "the run must be killed before it ends"
+    );
+
+    let output = sac(&["--resume", run_dir.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(
+        stdout.contains("resumed from") && stdout.contains("restored with"),
+        "{stdout}"
+    );
+    let columns = progress(&runs);
+    let steps: Vec<u64> = columns["global_step"]
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert!(
+        steps.windows(2).all(|w| w[0] < w[1]),
+        "one row per step, in order: {steps:?}"
+    );
+    assert_eq!(*steps.last().unwrap(), 6000);
+    let updates: Vec<u64> = columns["steps/nr_updates"]
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert_eq!(
+        *updates.last().unwrap(),
+        5000,
+        "update counter carried over: {updates:?}"
+    );
+
+    let missing = sac(&["--resume", "/nonexistent/run"]);
+    let stderr = String::from_utf8(missing.stderr).unwrap();
+    assert!(
+        !missing.status.success() && stderr.contains("not a run folder"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&runs).unwrap();
+}

@@ -97,6 +97,8 @@ pub struct Logger {
     nr_episodes: u64,
     total_timesteps: u64,
     started: Instant,
+    /// The step this process started at (non-zero when resumed), for the ETA.
+    start_step: u64,
     last_write: (Instant, u64),
 }
 
@@ -105,6 +107,12 @@ impl Logger {
     /// `models/` and, with `--track-tb`, the event file.
     pub fn create(run: &RunArgs, config: &impl Serialize, total_timesteps: u64) -> Result<Logger> {
         let run_dir = run.run_dir();
+        if run_dir.join("progress.csv").exists() {
+            anyhow::bail!(
+                "{} already holds a run; choose another --run-name (or resume that run)",
+                run_dir.display()
+            );
+        }
         let models = run_dir.join("models");
         std::fs::create_dir_all(&models)
             .with_context(|| format!("creating run folder {}", models.display()))?;
@@ -119,12 +127,41 @@ impl Logger {
         )
         .with_context(|| format!("writing {}", config_path.display()))?;
         let csv = CsvLog::create(&run_dir.join("progress.csv"))?;
+        log_line(&format!("logging to {}", run_dir.display()));
+        Logger::with(run, run_dir, csv, total_timesteps, 0, 0)
+    }
+
+    /// Continues the run in `run`'s folder from a checkpoint at `global_step` (with `nr_episodes` episodes
+    /// done): `progress.csv` keeps its rows up to that step, and TensorBoard gets a new event file beside
+    /// the old one (TensorBoard reads a folder's files as one run).
+    pub fn resume(
+        run: &RunArgs,
+        total_timesteps: u64,
+        global_step: u64,
+        nr_episodes: u64,
+    ) -> Result<Logger> {
+        let run_dir = run.run_dir();
+        let csv = CsvLog::resume(&run_dir.join("progress.csv"), global_step)?;
+        log_line(&format!(
+            "resuming {} at step {global_step}",
+            run_dir.display()
+        ));
+        Logger::with(run, run_dir, csv, total_timesteps, global_step, nr_episodes)
+    }
+
+    fn with(
+        run: &RunArgs,
+        run_dir: PathBuf,
+        csv: CsvLog,
+        total_timesteps: u64,
+        global_step: u64,
+        nr_episodes: u64,
+    ) -> Result<Logger> {
         let tensorboard = if run.track_tb {
             Some(EventWriter::create(&run_dir)?)
         } else {
             None
         };
-        log_line(&format!("logging to {}", run_dir.display()));
         let now = Instant::now();
         Ok(Logger {
             run_dir,
@@ -133,11 +170,16 @@ impl Logger {
             tensorboard,
             pending: BTreeMap::new(),
             recent_returns: VecDeque::with_capacity(RECENT_EPISODES),
-            nr_episodes: 0,
+            nr_episodes,
             total_timesteps,
             started: now,
-            last_write: (now, 0),
+            start_step: global_step,
+            last_write: (now, global_step),
         })
+    }
+
+    pub fn nr_episodes(&self) -> u64 {
+        self.nr_episodes
     }
 
     pub fn run_dir(&self) -> &std::path::Path {
@@ -214,7 +256,7 @@ impl Logger {
     fn progress_line(&self, global_step: u64, sps: f64) -> String {
         let elapsed = self.started.elapsed();
         let remaining = self.total_timesteps.saturating_sub(global_step);
-        let average_sps = global_step as f64 / elapsed.as_secs_f64().max(1e-9);
+        let average_sps = (global_step - self.start_step) as f64 / elapsed.as_secs_f64().max(1e-9);
         let eta =
             (average_sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / average_sps));
         let done = 100.0 * global_step as f64 / self.total_timesteps.max(1) as f64;
