@@ -2,6 +2,8 @@
 //! every step: observation and reward within 1e-5 (relative or absolute, whichever is looser), terminated
 //! and truncated exactly, and the episode ending on the recorded step.
 
+mod common;
+
 use envs::{Env, PhysicalState};
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -34,21 +36,11 @@ struct Expected {
 }
 
 fn close(actual: f64, expected: f64) -> bool {
-    (actual - expected).abs() <= TOLERANCE * expected.abs().max(1.0)
+    common::close(actual, expected, TOLERANCE)
 }
 
 fn assert_observation(context: &str, actual: &[f32], expected: &[f32]) {
-    assert_eq!(
-        actual.len(),
-        expected.len(),
-        "{context}: observation length"
-    );
-    for (i, (&a, &e)) in actual.iter().zip(expected).enumerate() {
-        assert!(
-            close(a.into(), e.into()),
-            "{context}: observation[{i}] is {a}, Gymnasium has {e}\n  ours:      {actual:?}\n  gymnasium: {expected:?}"
-        );
-    }
+    common::assert_observation(context, actual, expected, TOLERANCE);
 }
 
 /// Replays every episode of one fixture; returns how many steps were compared.

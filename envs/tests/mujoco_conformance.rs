@@ -2,6 +2,8 @@
 //! bindings, the binary rlx-rs links) and requires agreement at every step: observation, reward and every
 //! `info` value we report within 1e-6 (relative, or absolute below 1), terminated and truncated exactly.
 
+mod common;
+
 use envs::{Env, PhysicalState};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -37,17 +39,11 @@ struct Expected {
 }
 
 fn close(actual: f64, expected: f64) -> bool {
-    (actual - expected).abs() <= TOLERANCE * expected.abs().max(1.0)
+    common::close(actual, expected, TOLERANCE)
 }
 
 fn assert_observation(context: &str, actual: &[f32], expected: &[f32]) {
-    assert_eq!(actual.len(), expected.len(), "{context}: observation size");
-    for (i, (&a, &e)) in actual.iter().zip(expected).enumerate() {
-        assert!(
-            close(a.into(), e.into()),
-            "{context}: observation[{i}] is {a}, Gymnasium has {e}"
-        );
-    }
+    common::assert_observation(context, actual, expected, TOLERANCE);
 }
 
 fn replay(env_id: &str) {

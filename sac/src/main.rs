@@ -168,36 +168,33 @@ fn train(config: &Config) -> Result<()> {
     let mut agent = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)?;
     let mut buffer = ReplayBuffer::new(hp.buffer_size as usize, obs_dim, action_dim);
     let mut batch = Batch::default();
-    let (mut global_step, mut nr_updates) = (0u64, 0u64);
-    let mut best_recent_return = f64::NEG_INFINITY;
-    let mut logger = match &config.resume {
-        None => Logger::create(&config.run, config, hp.total_timesteps)?,
+    let (mut logger, resumed) = match &config.resume {
+        None => (
+            Logger::create(&config.run, config, hp.total_timesteps)?,
+            None,
+        ),
         Some(run_dir) => {
-            let latest = run_dir.join("models/latest");
-            let state = checkpoint::load_latest(&latest, &mut agent, &mut buffer)?;
-            (global_step, nr_updates, best_recent_return) = (
+            let state = resume(run_dir, config, &mut agent, &mut buffer)?;
+            let logger = Logger::resume(
+                &config.run,
+                hp.total_timesteps,
+                state.global_step,
+                state.nr_episodes,
+            )?;
+            (logger, Some(state))
+        }
+    };
+    let (mut global_step, mut nr_updates, mut best_recent_return) = match &resumed {
+        None => (0, 0, f64::NEG_INFINITY),
+        Some(state) => {
+            rng = state.rng()?;
+            // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
+            vec_env = config.env.make_vec(config.seed + state.global_step)?;
+            (
                 state.global_step,
                 state.nr_updates,
                 state.best_recent_return,
-            );
-            rng = state.rng()?;
-            // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
-            vec_env = config.env.make_vec(config.seed + global_step)?;
-            log_line(&format!(
-                "resumed from {} at step {global_step} ({nr_updates} updates, replay buffer {})",
-                latest.display(),
-                if state.replay_buffer_next.is_some() {
-                    format!("restored with {} transitions", buffer.len())
-                } else {
-                    "empty: it refills before updates resume".into()
-                }
-            ));
-            Logger::resume(
-                &config.run,
-                hp.total_timesteps,
-                global_step,
-                state.nr_episodes,
-            )?
+            )
         }
     };
     let models = logger.run_dir().join("models");
@@ -353,6 +350,29 @@ fn train(config: &Config) -> Result<()> {
         logger.run_dir().display()
     ));
     Ok(())
+}
+
+/// Loads the latest checkpoint of the run in `run_dir` into `agent` and `buffer`.
+fn resume(
+    run_dir: &std::path::Path,
+    config: &Config,
+    agent: &mut Agent,
+    buffer: &mut ReplayBuffer,
+) -> Result<checkpoint::TrainingState> {
+    let latest = run_dir.join("models/latest");
+    let state = checkpoint::load_latest(&latest, agent, buffer)?;
+    let restored = match state.replay_buffer_next {
+        Some(_) => format!("restored with {} transitions", buffer.len()),
+        None => "empty: it refills before updates resume".into(),
+    };
+    log_line(&format!(
+        "resumed from {} at step {} ({} updates; replay buffer {restored}; {} total steps)",
+        latest.display(),
+        state.global_step,
+        state.nr_updates,
+        config.hp.total_timesteps
+    ));
+    Ok(state)
 }
 
 /// Undiscounted returns of `episodes` deterministic episodes (tanh of the policy mean).
