@@ -1,6 +1,8 @@
 //! Ant: a four-legged robot rewarded for forward speed while its torso stays between 0.2 and 1.0 high.
 
-use super::{control_cost, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version};
+use super::{
+    control_cost, planar_motion, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version,
+};
 use crate::env::Env;
 use anyhow::Result;
 
@@ -115,13 +117,9 @@ impl Task for Ant {
                         .flatten()
                         .map(|f| f.clamp(-CONTACT_FORCE_LIMIT, CONTACT_FORCE_LIMIT).powi(2))
                         .sum::<f64>();
-                let (x, y) = (qpos[0], qpos[1]);
-                info.copy_from_slice(&[
-                    x,
-                    y,
-                    (x * x + y * y).sqrt(),
-                    x_velocity,
-                    y_velocity,
+                let motion = planar_motion([qpos[0], qpos[1]], [x_velocity, y_velocity]);
+                info[..5].copy_from_slice(&motion);
+                info[5..].copy_from_slice(&[
                     forward_reward,
                     -ctrl_cost,
                     -contact_cost,
@@ -133,18 +131,12 @@ impl Task for Ant {
             Version::V4 => {
                 // v4 pays the healthy reward on the terminal step too, and has no contact cost by default.
                 let healthy_reward = 1.0;
-                let (x, y) = (after[0], after[1]);
-                info.copy_from_slice(&[
-                    forward_reward,
-                    -ctrl_cost,
-                    healthy_reward,
-                    x,
-                    y,
-                    (x * x + y * y).sqrt(),
-                    x_velocity,
-                    y_velocity,
-                    forward_reward,
-                ]);
+                info[..3].copy_from_slice(&[forward_reward, -ctrl_cost, healthy_reward]);
+                info[3..8].copy_from_slice(&planar_motion(
+                    [after[0], after[1]],
+                    [x_velocity, y_velocity],
+                ));
+                info[8] = forward_reward;
                 (forward_reward + healthy_reward - ctrl_cost, !healthy)
             }
         }

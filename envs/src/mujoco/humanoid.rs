@@ -1,6 +1,8 @@
 //! Humanoid (walk forward) and HumanoidStandup (get up from lying), on the same 17-actuator body.
 
-use super::{sum_of_squares, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version};
+use super::{
+    planar_motion, sum_of_squares, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version,
+};
 use crate::env::Env;
 use anyhow::Result;
 
@@ -135,13 +137,9 @@ impl Task for Humanoid {
             Version::V5 => {
                 let healthy_reward = 5.0 * f64::from(u8::from(healthy));
                 let contact_cost = contact_cost(sim, 5e-7);
-                let (x, y) = (sim.data.qpos()[0], sim.data.qpos()[1]);
-                info.copy_from_slice(&[
-                    x,
-                    y,
-                    (x * x + y * y).sqrt(),
-                    x_velocity,
-                    y_velocity,
+                let position = [sim.data.qpos()[0], sim.data.qpos()[1]];
+                info[..5].copy_from_slice(&planar_motion(position, [x_velocity, y_velocity]));
+                info[5..].copy_from_slice(&[
                     healthy_reward,
                     forward_reward,
                     -ctrl_cost,
@@ -154,18 +152,9 @@ impl Task for Humanoid {
             }
             Version::V4 => {
                 let healthy_reward = 5.0;
-                let (x, y) = (after[0], after[1]);
-                info.copy_from_slice(&[
-                    forward_reward,
-                    -ctrl_cost,
-                    healthy_reward,
-                    x,
-                    y,
-                    (x * x + y * y).sqrt(),
-                    x_velocity,
-                    y_velocity,
-                    forward_reward,
-                ]);
+                info[..3].copy_from_slice(&[forward_reward, -ctrl_cost, healthy_reward]);
+                info[3..8].copy_from_slice(&planar_motion(after, [x_velocity, y_velocity]));
+                info[8] = forward_reward;
                 (forward_reward + healthy_reward - ctrl_cost, !healthy)
             }
         }

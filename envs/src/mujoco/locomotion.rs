@@ -1,7 +1,9 @@
 //! The planar runners: Hopper, Walker2d (rewarded for forward speed while healthy), HalfCheetah and Swimmer
 //! (forward speed only, never terminate).
 
-use super::{control_cost, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version};
+use super::{
+    control_cost, planar_motion, Meta, MujocoEnv, ObservationWriter, Simulation, Task, Version,
+};
 use crate::env::Env;
 use anyhow::Result;
 
@@ -264,27 +266,17 @@ impl Task for Swimmer {
         let (x_velocity, y_velocity) = ((x - before[0]) / dt, (y - before[1]) / dt);
         let forward_reward = 1.0 * x_velocity;
         let ctrl_cost = control_cost(1e-4, action);
-        let distance = (x * x + y * y).sqrt();
+        let motion = planar_motion([x, y], [x_velocity, y_velocity]);
         match self.version {
-            Version::V5 => info.copy_from_slice(&[
-                x,
-                y,
-                distance,
-                x_velocity,
-                y_velocity,
-                forward_reward,
-                -ctrl_cost,
-            ]),
-            Version::V4 => info.copy_from_slice(&[
-                forward_reward,
-                -ctrl_cost,
-                x,
-                y,
-                distance,
-                x_velocity,
-                y_velocity,
-                forward_reward,
-            ]),
+            Version::V5 => {
+                info[..5].copy_from_slice(&motion);
+                info[5..].copy_from_slice(&[forward_reward, -ctrl_cost]);
+            }
+            Version::V4 => {
+                info[..2].copy_from_slice(&[forward_reward, -ctrl_cost]);
+                info[2..7].copy_from_slice(&motion);
+                info[7] = forward_reward;
+            }
         }
         (forward_reward - ctrl_cost, false)
     }

@@ -220,6 +220,11 @@ pub fn control_cost(weight: f64, action: &[f32]) -> f64 {
     f64::from(weight as f32 * action.iter().map(|a| a * a).sum::<f32>())
 }
 
+/// Gymnasium's `x_position`, `y_position`, `distance_from_origin`, `x_velocity`, `y_velocity`, in that order.
+pub fn planar_motion([x, y]: [f64; 2], [x_velocity, y_velocity]: [f64; 2]) -> [f64; 5] {
+    [x, y, (x * x + y * y).sqrt(), x_velocity, y_velocity]
+}
+
 pub fn sum_of_squares<'a>(values: impl IntoIterator<Item = &'a f64>) -> f64 {
     values.into_iter().map(|v| v * v).sum()
 }
