@@ -154,10 +154,12 @@ impl Adam {
     /// Backpropagates `loss` and takes one step; returns the gradient's global L2 norm (for logging).
     pub fn minimize(&mut self, loss: &Tensor) -> Result<f64> {
         let grads = loss.backward()?;
-        self.step(&grads)
+        self.step(&[grads])
     }
 
-    fn step(&mut self, grads: &GradStore) -> Result<f64> {
+    /// One step on gradients spread over several stores (of losses that add up to the one minimised,
+    /// computed apart, e.g. on two threads); each parameter's gradient is in one of them.
+    pub fn step(&mut self, stores: &[GradStore]) -> Result<f64> {
         self.steps += 1;
         let t = self.steps as i32;
         let mut squared_norm = 0.0;
@@ -167,7 +169,7 @@ impl Adam {
             .zip(&mut self.first_moments)
             .zip(&mut self.second_moments)
         {
-            let Some(grad) = grads.get(param) else {
+            let Some(grad) = stores.iter().find_map(|grads| grads.get(param)) else {
                 bail!(
                     "no gradient for a parameter of shape {:?}: it does not affect the loss",
                     param.dims()

@@ -6,10 +6,15 @@ use crate::networks::{batch, Critic, Policy};
 use crate::optimizer::{polyak_update, Adam};
 use crate::replay_buffer::Batch;
 use anyhow::Result;
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+
+/// Critics at least this wide compute their gradients on two threads. Measured on Humanoid-v5 (2 cores):
+/// 256 units 43-44 -> 48-49 steps/s with two threads; 64 units 171-190 -> 169-170, so small ones stay on one.
+const PARALLEL_CRITICS_MIN_UNITS: usize = 128;
 
 /// Scalars of one update, for logging.
 #[derive(Clone, Copy, Debug, Default)]
@@ -39,6 +44,7 @@ pub struct Agent {
     gamma: f64,
     tau: f64,
     action_dim: usize,
+    hidden_units: usize,
     device: Device,
 }
 
@@ -79,6 +85,7 @@ impl Agent {
             gamma: hp.gamma,
             tau: hp.tau,
             action_dim,
+            hidden_units: hidden,
             device,
         })
     }
@@ -161,13 +168,26 @@ impl Agent {
         let target_q =
             (rewards + (not_terminated * soft_next_value)?.affine(self.gamma, 0.0)?)?.detach();
 
-        // Critic loss: the mean squared error of both critics against the target.
-        let q1 = self.critics[0].forward(&obs, &actions)?;
-        let q2 = self.critics[1].forward(&obs, &actions)?;
-        let q_loss = ((q1.sub(&target_q)?.sqr()?.mean_all()?
-            + q2.sub(&target_q)?.sqr()?.mean_all()?)?
-            * 0.5)?;
-        let critic_grad_norm = self.critic_optimizer.minimize(&q_loss)?;
+        // Critic loss: the mean of both critics' squared errors against the target. The two halves share no
+        // weights, so for wide critics the second one's gradient is computed on the second core meanwhile.
+        let half_loss = |critic: &Critic| -> Result<(Tensor, Tensor, GradStore)> {
+            let q = critic.forward(&obs, &actions)?;
+            let loss = (q.sub(&target_q)?.sqr()?.mean_all()? * 0.5)?;
+            let grads = loss.backward()?;
+            Ok((q, loss, grads))
+        };
+        let (first, second) = if self.hidden_units >= PARALLEL_CRITICS_MIN_UNITS {
+            std::thread::scope(|scope| {
+                let second = scope.spawn(|| half_loss(&self.critics[1]));
+                let first = half_loss(&self.critics[0]);
+                (first, second.join().expect("critic thread panicked"))
+            })
+        } else {
+            (half_loss(&self.critics[0]), half_loss(&self.critics[1]))
+        };
+        let ((q1, loss1, grads1), (_, loss2, grads2)) = (first?, second?);
+        let q_loss = (loss1 + loss2)?;
+        let critic_grad_norm = self.critic_optimizer.step(&[grads1, grads2])?;
 
         // Policy loss: E[alpha log pi(a|s) - min_j Q_j(s, a)], a reparameterised so the gradient flows through
         // the critics into the policy (the critics' own weights are frozen here).

@@ -184,6 +184,7 @@ fn inverted_pendulum_learns_to_balance_and_the_saved_model_tests() {
 
 #[test]
 fn the_same_seed_gives_the_same_progress_csv() {
+    // 128 units: wide enough that the two critics' gradients are computed on two threads.
     let args = [
         "--env",
         "pendulum",
@@ -194,7 +195,7 @@ fn the_same_seed_gives_the_same_progress_csv() {
         "--learning-starts",
         "1000",
         "--nr-hidden-units",
-        "32",
+        "128",
         "--logging-frequency",
         "500",
     ];
