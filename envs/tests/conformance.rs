@@ -35,10 +35,6 @@ struct Expected {
     truncated: bool,
 }
 
-fn close(actual: f64, expected: f64) -> bool {
-    common::close(actual, expected, TOLERANCE)
-}
-
 fn assert_observation(context: &str, actual: &[f32], expected: &[f32]) {
     common::assert_observation(context, actual, expected, TOLERANCE);
 }
@@ -76,18 +72,13 @@ fn replay(env_id: &str) -> usize {
         for (t, (action, expected)) in episode.actions.iter().zip(&episode.steps).enumerate() {
             let context = format!("{name}, step {}", t + 1);
             let step = env.step(action, &mut observation, &mut info).unwrap();
-            assert_observation(&context, &observation, &expected.observation);
-            assert!(
-                close(step.reward, expected.reward),
-                "{context}: reward {} vs Gymnasium's {}",
-                step.reward,
-                expected.reward
-            );
-            assert_eq!(
-                step.terminated, expected.terminated,
-                "{context}: terminated"
-            );
-            assert_eq!(step.truncated, expected.truncated, "{context}: truncated");
+            let recorded = common::Recorded {
+                observation: &expected.observation,
+                reward: expected.reward,
+                terminated: expected.terminated,
+                truncated: expected.truncated,
+            };
+            common::assert_step(&context, step, &observation, recorded, TOLERANCE);
             let last = t + 1 == episode.steps.len();
             assert_eq!(
                 step.done(),

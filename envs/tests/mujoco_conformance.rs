@@ -84,18 +84,13 @@ fn replay(env_id: &str) {
         for (t, (action, expected)) in episode.actions.iter().zip(&episode.steps).enumerate() {
             let context = format!("{name}, step {}", t + 1);
             let step = env.step(action, &mut observation, &mut info).unwrap();
-            assert_observation(&context, &observation, &expected.observation);
-            assert!(
-                close(step.reward, expected.reward),
-                "{context}: reward {} vs Gymnasium's {}",
-                step.reward,
-                expected.reward
-            );
-            assert_eq!(
-                step.terminated, expected.terminated,
-                "{context}: terminated"
-            );
-            assert_eq!(step.truncated, expected.truncated, "{context}: truncated");
+            let recorded = common::Recorded {
+                observation: &expected.observation,
+                reward: expected.reward,
+                terminated: expected.terminated,
+                truncated: expected.truncated,
+            };
+            common::assert_step(&context, step, &observation, recorded, TOLERANCE);
             for (key, value) in spec.info_names.iter().zip(&info) {
                 let theirs = expected.info.get(key).unwrap_or_else(|| {
                     panic!(
