@@ -218,6 +218,13 @@ impl Logger {
             .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
     }
 
+    /// Mean return of the last `n` training episodes (at most 100), once there is one.
+    pub fn mean_of_last_returns(&self, n: usize) -> Option<f64> {
+        let count = n.min(self.recent_returns.len());
+        (count > 0)
+            .then(|| self.recent_returns.iter().rev().take(count).sum::<f64>() / count as f64)
+    }
+
     /// Writes the metrics added since the last write, plus `steps/nr_env_steps`, `steps/nr_episodes` and
     /// `time/sps`, at env step `global_step`.
     pub fn write(&mut self, global_step: u64) -> Result<()> {

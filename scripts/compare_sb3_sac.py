@@ -1,0 +1,49 @@
+#!/usr/bin/env python3
+"""One SB3 SAC training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
+
+Writes a CSV with a row every LOG_EVERY env steps: `step` and `rollout/episode_return`, the mean return of the
+training episodes that ended since the previous row (empty when none did), the same statistic rlx-rs logs.
+Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV
+"""
+
+import csv
+import sys
+
+import gymnasium as gym
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+class IntervalReturns(BaseCallback):
+    def __init__(self, log_every, writer):
+        super().__init__()
+        self.log_every, self.writer, self.returns = log_every, writer, []
+
+    def _on_step(self):
+        for info in self.locals["infos"]:
+            if "episode" in info:  # added by SB3's Monitor wrapper when an episode ends
+                self.returns.append(info["episode"]["r"])
+        if self.num_timesteps % self.log_every == 0:
+            mean = sum(self.returns) / len(self.returns) if self.returns else ""
+            self.writer.writerow([self.num_timesteps, mean])
+            self.returns = []
+        return True
+
+
+def main():
+    env_id, seed, total, hidden, log_every, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), \
+        int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", gym.make(env_id), learning_rate=3e-4, buffer_size=1_000_000, learning_starts=5000,
+                batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto",
+                target_entropy="auto", policy_kwargs=dict(net_arch=[hidden, hidden]), device="cpu", seed=seed,
+                verbose=0)
+    with open(out, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["step", "rollout/episode_return"])
+        model.learn(total_timesteps=total, callback=IntervalReturns(log_every, writer))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Plots rlx-rs against SB3 learning curves and prints the Markdown table for BENCHMARKS.md.
+
+Reads DIR/{rlx,sb3}-ENV-SEED.csv (columns `step` and `rollout/episode_return`: the mean return of the training
+episodes that ended in each log interval). The final return of a run is the mean of its rows in the last 10% of
+its steps; the table gives the mean over seeds and the seeds' range, and whether rlx-rs's mean lies within
+SB3's range. Usage: plot_comparison.py DIR OUT_PNG TITLE ENV [ENV ...]
+"""
+
+import csv
+import glob
+import math
+import os
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def read_curve(path):
+    steps, returns, last = [], [], math.nan
+    with open(path) as file:
+        for row in csv.DictReader(file):
+            value = row.get("rollout/episode_return", "")
+            last = float(value) if value not in ("", None) else last  # no episode ended: keep the last mean
+            steps.append(int(float(row.get("step") or row["global_step"])))
+            returns.append(last)
+    return steps, returns
+
+
+def final_return(steps, returns):
+    cutoff = 0.9 * steps[-1]
+    tail = [r for s, r in zip(steps, returns) if s > cutoff and not math.isnan(r)]
+    return sum(tail) / len(tail)
+
+
+def main():
+    folder, out_png, title, envs = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+    figure, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
+    print(f"| env | implementation | seeds | final return, mean | final return, seed range | within SB3's range |")
+    print("|---|---|---|---|---|---|")
+    for axis, env in zip(axes[0], envs):
+        sb3_range = None
+        for impl, label, colour in (("sb3", "SB3", "tab:blue"), ("rlx", "rlx-rs", "tab:orange")):
+            paths = sorted(glob.glob(os.path.join(folder, f"{impl}-{env}-*.csv")))
+            curves = [read_curve(p) for p in paths]
+            if not curves:
+                continue
+            length = min(len(s) for s, _ in curves)
+            steps = curves[0][0][:length]
+            columns = list(zip(*(r[:length] for _, r in curves)))
+            mean = [sum(c) / len(c) for c in columns]
+            axis.plot(steps, mean, color=colour, label=f"{label} ({len(curves)} seeds)")
+            axis.fill_between(steps, [min(c) for c in columns], [max(c) for c in columns], color=colour, alpha=0.2)
+            finals = [final_return(s, r) for s, r in curves]
+            finals_mean = sum(finals) / len(finals)
+            within = ""
+            if impl == "sb3":
+                sb3_range = (min(finals), max(finals))
+            elif sb3_range is not None:
+                within = "yes" if sb3_range[0] <= finals_mean <= sb3_range[1] else "no"
+            print(f"| {env} | {label} | {len(finals)} | {finals_mean:.0f} | {min(finals):.0f} .. {max(finals):.0f} "
+                  f"| {within} |")
+        axis.set_title(f"{env}: {title}")
+        axis.set_xlabel("env steps")
+        axis.set_ylabel("training episode return")
+        axis.grid(alpha=0.3)
+        axis.legend()
+    figure.tight_layout()
+    figure.savefig(out_png, dpi=100)
+
+
+if __name__ == "__main__":
+    main()
