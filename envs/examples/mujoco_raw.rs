@@ -1,7 +1,8 @@
 //! The floor under `envs bench` for a MuJoCo env: the same model stepped with nothing but MuJoCo's own calls
 //! (random controls, `frame_skip` x `mj_step`), no observation, reward or contact-force pass. Episodes end
-//! like Humanoid-v5's (torso height outside (1, 2), or 1000 steps) and restart with Gymnasium's reset
-//! (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of states.
+//! after 1000 steps, or for the humanoid models like Humanoid's (torso height outside (1, 2)), and restart
+//! with Gymnasium's reset (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of
+//! states.
 //!
 //! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000`
 
@@ -36,6 +37,7 @@ fn main() -> Result<()> {
         sim.set_state(&qpos, &qvel);
     };
     reset(&mut sim);
+    let falls = xml.starts_with("humanoid");
     let (mut episode_steps, mut episodes) = (0, 0);
     let start = Instant::now();
     for step in 0..steps {
@@ -48,7 +50,7 @@ fn main() -> Result<()> {
         }
         episode_steps += 1;
         let z = sim.data.qpos()[2];
-        if !(1.0 < z && z < 2.0) || episode_steps == 1000 {
+        if (falls && !(1.0 < z && z < 2.0)) || episode_steps == 1000 {
             reset(&mut sim);
             (episode_steps, episodes) = (0, episodes + 1);
         }
