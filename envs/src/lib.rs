@@ -13,6 +13,7 @@ pub mod env;
 pub mod logging;
 pub mod mujoco;
 pub mod registry;
+pub mod socket;
 pub mod spaces;
 pub mod vector;
 

@@ -124,7 +124,7 @@ pub fn registered() -> &'static [Registration] {
 }
 
 /// Names compare without case, `-` or `_`: `CartPole-v1`, `cartpole_v1` and `CARTPOLE-V1` are one name.
-fn normalized(name: &str) -> String {
+pub(crate) fn normalized(name: &str) -> String {
     name.chars()
         .filter(|c| *c != '-' && *c != '_')
         .flat_map(char::to_lowercase)
@@ -144,12 +144,18 @@ pub fn lookup(name: &str) -> Result<&'static Registration> {
         .iter()
         .map(|r| format!("{} ({})", r.short_name, r.id))
         .collect();
-    bail!("unknown env `{name}`; known envs: {}", known.join(", "))
+    bail!(
+        "unknown env `{name}`; known envs: {}, and socket (an env served by a client over TCP)",
+        known.join(", ")
+    )
 }
 
 /// Makes an environment by Gymnasium id or short name, with its time limit and action check, as
 /// Gymnasium's `gymnasium.make` does.
 pub fn make(name: &str) -> Result<Box<dyn Env>> {
+    if normalized(name) == crate::socket::SOCKET_ENV_ID {
+        bail!("`socket` envs are served by clients over TCP: give `--env socket` (with --port, --ip) to an algorithm crate, or make them with `EnvArgs::make_vec` or `envs::socket::make_socket_envs`");
+    }
     let registration = lookup(name)?;
     let env = (registration.new)().with_context(|| format!("making env `{}`", registration.id))?;
     Ok(Box::new(TimeLimit::new(env)))

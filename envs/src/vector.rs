@@ -7,6 +7,7 @@
 
 use crate::env::{Env, EnvSpec};
 use crate::registry;
+use crate::socket::{make_socket_envs, SocketOptions, SOCKET_ENV_ID};
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -25,16 +26,82 @@ pub struct EnvArgs {
     /// per vector step, so this pays off for MuJoCo or socket envs, not for classic control.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub env_threads: u64,
+    /// `--env socket`: the address the env copies listen on for their clients.
+    #[arg(long, default_value = "localhost")]
+    #[serde(default = "default_ip")]
+    pub ip: String,
+    /// `--env socket`: copy i listens on this port + i (an evaluation copy on port + nr_envs).
+    #[arg(long, default_value_t = 5555)]
+    #[serde(default = "default_port")]
+    pub port: u16,
+    /// `--env socket`: after a client disconnects, wait for it to reconnect (its episode ends as truncated)
+    /// instead of stopping with an error.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    #[serde(default = "default_reconnect")]
+    pub reconnect: bool,
+    /// `--env socket`: seconds a connected client may take to answer (0: no limit); past it, training stops
+    /// with an error naming the port.
+    #[arg(long, default_value_t = 60.0)]
+    #[serde(default = "default_step_timeout")]
+    pub step_timeout: f64,
+}
+
+fn default_ip() -> String {
+    "localhost".into()
+}
+fn default_port() -> u16 {
+    5555
+}
+fn default_reconnect() -> bool {
+    true
+}
+fn default_step_timeout() -> f64 {
+    60.0
 }
 
 impl EnvArgs {
+    /// Whether `--env` names the socket env (served by clients over TCP).
+    pub fn is_socket(&self) -> bool {
+        registry::normalized(&self.env) == SOCKET_ENV_ID
+    }
+
+    pub fn socket_options(&self) -> Result<SocketOptions> {
+        if !(self.step_timeout >= 0.0 && self.step_timeout.is_finite()) {
+            bail!(
+                "--step-timeout must be a number of seconds >= 0, got {}",
+                self.step_timeout
+            );
+        }
+        Ok(SocketOptions {
+            ip: self.ip.clone(),
+            port: self.port,
+            reconnect: self.reconnect,
+            step_timeout: (self.step_timeout > 0.0)
+                .then(|| std::time::Duration::from_secs_f64(self.step_timeout)),
+        })
+    }
+
+    /// The training env: `--nr-envs` copies of `--env`, copy i seeded with seed + i.
     pub fn make_vec(&self, seed: u64) -> Result<VecEnv> {
+        if self.is_socket() {
+            let envs = make_socket_envs(&self.socket_options()?, 0, self.nr_envs as usize)?;
+            return VecEnv::from_envs(envs, seed, self.env_threads as usize);
+        }
         VecEnv::new(
             &self.env,
             self.nr_envs as usize,
             seed,
             self.env_threads as usize,
         )
+    }
+
+    /// One more copy of `--env` (for evaluation or test mode); a socket copy listens on port + `index`.
+    pub fn make_one(&self, index: usize) -> Result<Box<dyn Env>> {
+        if self.is_socket() {
+            let mut envs = make_socket_envs(&self.socket_options()?, index, 1)?;
+            return Ok(envs.remove(0));
+        }
+        registry::make(&self.env)
     }
 }
 

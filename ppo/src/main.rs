@@ -261,7 +261,11 @@ fn train(config: &Config) -> Result<()> {
             }
         };
     let models = logger.run_dir().join("models");
-    let mut eval_env = envs::make(&config.env.env)?;
+    // Evaluation runs on its own copy (for `--env socket`, one more client on port + nr_envs).
+    let mut eval_env = match hp.evaluation_frequency > 0 {
+        true => Some(config.env.make_one(nr_envs)?),
+        false => None,
+    };
     let mut buffer = RolloutBuffer::new(hp.nr_steps as usize, nr_envs, obs_dim, width);
 
     // `observations` is what the networks see: normalised if asked for.
@@ -427,7 +431,7 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluate and log (once per iteration).
-        if global_step >= next_eval {
+        if let (true, Some(eval_env)) = (global_step >= next_eval, eval_env.as_mut()) {
             let started = Instant::now();
             let returns = evaluate(
                 &agent,
@@ -507,7 +511,7 @@ fn test(config: &Config) -> Result<()> {
     if config.save_model || config.run.track_tb {
         bail!("--mode test writes nothing: drop --save-model and --track-tb");
     }
-    let mut env = envs::make(&config.env.env)?;
+    let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
     let action_space = ActionSpace::of(&spec)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);

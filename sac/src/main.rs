@@ -198,7 +198,11 @@ fn train(config: &Config) -> Result<()> {
         }
     };
     let models = logger.run_dir().join("models");
-    let mut eval_env = envs::make(&config.env.env)?;
+    // Evaluation runs on its own copy (for `--env socket`, one more client on port + nr_envs).
+    let mut eval_env = match hp.evaluation_frequency > 0 {
+        true => Some(config.env.make_one(nr_envs)?),
+        false => None,
+    };
 
     let mut observations = vec_env.reset()?.to_vec();
     let mut policy_actions = vec![0.0f32; nr_envs * action_dim];
@@ -323,7 +327,7 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluate and log.
-        if global_step >= next_eval {
+        if let (true, Some(eval_env)) = (global_step >= next_eval, eval_env.as_mut()) {
             let started = Instant::now();
             let returns = evaluate(
                 &agent,
@@ -415,7 +419,7 @@ fn test(config: &Config) -> Result<()> {
     if config.save_model || config.run.track_tb {
         bail!("--mode test writes nothing: drop --save-model and --track-tb");
     }
-    let mut env = envs::make(&config.env.env)?;
+    let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
     envs::require_action_space(&spec, SpaceKind::Continuous, "sac")?;
     let (obs_dim, action_dim) = (
