@@ -86,11 +86,15 @@ fn json_messages_split_across_writes_or_coalesced_in_one() {
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [1.0, 2.0, 3.0]);
     let step = env.step(&[0.5, -0.25], &mut obs, &mut info).unwrap();
-    assert_eq!((step.reward, step.terminated, step.truncated), (1.5, false, true));
+    assert_eq!(
+        (step.reward, step.terminated, step.truncated),
+        (1.5, false, true)
+    );
     assert_eq!((obs, info), ([4.0, 5.0, 6.0], [7.5]));
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [0.0, 0.0, 1.0]);
-    env.step(&[0.0, 0.0], &mut obs, &mut info).expect_err("client hung up without reconnect");
+    env.step(&[0.0, 0.0], &mut obs, &mut info)
+        .expect_err("client hung up without reconnect");
     client.join().unwrap();
 }
 
@@ -187,7 +191,11 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
     let step = env.step(&[0.3], &mut obs, &mut []).unwrap();
     first.join().unwrap();
     assert!(step.truncated && !step.terminated && step.reward == 0.0);
-    assert_eq!(obs, [1.0, 1.0], "the final observation is the last one received");
+    assert_eq!(
+        obs,
+        [1.0, 1.0],
+        "the final observation is the last one received"
+    );
 
     // The next episode starts once the simulator is back.
     let second = thread::spawn(move || {
@@ -198,7 +206,9 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
             .unwrap();
         read_json(&mut stream);
         stream
-            .write_all(br#"{"observation": [6, 6], "reward": 2, "terminated": false, "truncated": false}"#)
+            .write_all(
+                br#"{"observation": [6, 6], "reward": 2, "terminated": false, "truncated": false}"#,
+            )
             .unwrap();
     });
     env.reset(None, &mut obs).unwrap();
@@ -236,7 +246,10 @@ fn a_hung_client_times_out_with_an_error_naming_the_port() {
     env.reset(None, &mut [0.0]).unwrap();
     let started = std::time::Instant::now();
     let message = error_text(env.step(&[0.0], &mut [0.0], &mut []));
-    assert!(started.elapsed() < Duration::from_millis(1200), "it waited for the timeout only");
+    assert!(
+        started.elapsed() < Duration::from_millis(1200),
+        "it waited for the timeout only"
+    );
     assert!(
         message.contains(&format!("port {port}")) && message.contains("within 0.2 s"),
         "{message}"
@@ -264,10 +277,18 @@ fn binary_frames_round_trip() {
         first.truncate(first.len() - 3); // split mid-frame
         stream.write_all(&first).unwrap();
         thread::sleep(Duration::from_millis(5));
-        stream.write_all(&frame(1, &floats(&[1.5, -2.5]))[first.len()..]).unwrap();
+        stream
+            .write_all(&frame(1, &floats(&[1.5, -2.5]))[first.len()..])
+            .unwrap();
         let mut header = [0u8; 5];
         stream.read_exact(&mut header).unwrap();
-        assert_eq!((u32::from_le_bytes(header[..4].try_into().unwrap()), header[4]), (9, 2));
+        assert_eq!(
+            (
+                u32::from_le_bytes(header[..4].try_into().unwrap()),
+                header[4]
+            ),
+            (9, 2)
+        );
         let mut action = [0u8; 8];
         stream.read_exact(&mut action).unwrap();
         let mut payload = floats(&[3.0, 4.0]);
@@ -282,7 +303,10 @@ fn binary_frames_round_trip() {
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [1.5, -2.5]);
     let step = env.step(&[0.25, -1.0], &mut obs, &mut info).unwrap();
-    assert_eq!((step.reward, step.terminated, step.truncated), (0.75, true, false));
+    assert_eq!(
+        (step.reward, step.terminated, step.truncated),
+        (0.75, true, false)
+    );
     assert_eq!((obs, info), ([3.0, 4.0], [9.0]));
     let action = client.join().unwrap();
     assert_eq!(&action[..4], &0.25f32.to_le_bytes());
@@ -294,7 +318,10 @@ fn binary_frames_round_trip() {
 fn the_java_client_round_trips() {
     let classes = std::env::temp_dir().join(format!("rlx-java-{}", std::process::id()));
     std::fs::create_dir_all(&classes).unwrap();
-    let source = concat!(env!("CARGO_MANIFEST_DIR"), "/../clients/java/RlxClient.java");
+    let source = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../clients/java/RlxClient.java"
+    );
     let compiled = std::process::Command::new("javac")
         .args(["-d", classes.to_str().unwrap(), source])
         .status()
@@ -303,8 +330,15 @@ fn the_java_client_round_trips() {
     for binary in [false, true] {
         let (listener, port) = free_listener();
         let mut java = std::process::Command::new("java");
-        java.args(["-cp", classes.to_str().unwrap(), "RlxClient", "--demo", "--host", "127.0.0.1"])
-            .args(["--port", &port.to_string()]);
+        java.args([
+            "-cp",
+            classes.to_str().unwrap(),
+            "RlxClient",
+            "--demo",
+            "--host",
+            "127.0.0.1",
+        ])
+        .args(["--port", &port.to_string()]);
         if binary {
             java.arg("--binary");
         }
@@ -316,7 +350,11 @@ fn the_java_client_round_trips() {
         for step_index in 1..=7 {
             let action = step_index as f32 * 0.1;
             let step = env.step(&[action], &mut obs, &mut []).unwrap();
-            let in_episode = if step_index <= 5 { step_index } else { step_index - 5 };
+            let in_episode = if step_index <= 5 {
+                step_index
+            } else {
+                step_index - 5
+            };
             assert_eq!(obs, [in_episode as f32, action], "binary {binary}");
             assert!((step.reward - f64::from(action)).abs() < 1e-6);
             assert_eq!(step.truncated, step_index == 5);

@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use envs::{Env, PhysicalState, Space, VecEnv};
+use envs::{Env, PhysicalState, Space};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -56,6 +56,11 @@ enum Command {
         env_threads: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// For `socket`: the address and first port the copies listen on for their clients.
+        #[arg(long, default_value = "localhost")]
+        ip: String,
+        #[arg(long, default_value_t = 5555)]
+        port: u16,
     },
 }
 
@@ -93,7 +98,20 @@ fn run(cli: Cli) -> Result<()> {
             nr_envs,
             env_threads,
             seed,
-        } => bench(&name, steps, nr_envs as usize, env_threads as usize, seed),
+            ip,
+            port,
+        } => {
+            let args = envs::EnvArgs {
+                env: name,
+                nr_envs,
+                env_threads,
+                ip,
+                port,
+                reconnect: false,
+                step_timeout: 60.0,
+            };
+            bench(&args, steps, seed)
+        }
     }
 }
 
@@ -196,8 +214,10 @@ fn trace(
     Ok(())
 }
 
-fn bench(name: &str, steps: u64, nr_envs: usize, env_threads: usize, seed: u64) -> Result<()> {
-    let mut vec_env = VecEnv::new(name, nr_envs, seed, env_threads)?;
+/// Steps/s of `args.nr_envs` copies (a socket env too: then clients must connect) with random actions.
+fn bench(args: &envs::EnvArgs, steps: u64, seed: u64) -> Result<()> {
+    let (nr_envs, env_threads) = (args.nr_envs as usize, args.env_threads as usize);
+    let mut vec_env = args.make_vec(seed)?;
     let space: Space = vec_env.spec().action_space.clone();
     // Actions are drawn before timing, so the figure is the env's cost alone.
     const ACTION_BATCHES: usize = 1024;

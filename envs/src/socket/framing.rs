@@ -212,12 +212,17 @@ mod tests {
         for piece in [1, 3, 7, 1000] {
             let mut stream = Trickle { bytes: text, piece };
             let mut reader = MessageReader::default();
-            let values: Vec<_> = (0..3).map(|_| reader.next_json(&mut stream).unwrap()).collect();
+            let values: Vec<_> = (0..3)
+                .map(|_| reader.next_json(&mut stream).unwrap())
+                .collect();
             assert_eq!(values[0]["a"], "}{\"");
             assert_eq!(values[0]["b"][1]["c"], 2);
             assert_eq!(values[1]["d"], 3);
             assert_eq!(values[2]["e"], 4);
-            assert!(matches!(reader.next_json(&mut stream), Err(ReadError::Disconnected)));
+            assert!(matches!(
+                reader.next_json(&mut stream),
+                Err(ReadError::Disconnected)
+            ));
         }
     }
 
@@ -227,7 +232,9 @@ mod tests {
         let err = reader.next_json(&mut &b"hello"[..]).unwrap_err();
         assert!(matches!(err, ReadError::Malformed(m) if m.contains("expected a JSON object")));
         let mut reader = MessageReader::default();
-        let err = reader.next_json(&mut &br#"{"observation": [NaN]}"#[..]).unwrap_err();
+        let err = reader
+            .next_json(&mut &br#"{"observation": [NaN]}"#[..])
+            .unwrap_err();
         assert!(matches!(err, ReadError::Malformed(m) if m.contains("NaN")));
         let mut reader = MessageReader::default();
         let err = reader.next_json(&mut &br#"{"a": 1,}"#[..]).unwrap_err();
@@ -238,7 +245,10 @@ mod tests {
     fn frames_split_and_coalesced() {
         let mut bytes = frame(1, &[1, 2, 3]);
         bytes.extend(frame(2, &[]));
-        let mut stream = Trickle { bytes: &bytes, piece: 2 };
+        let mut stream = Trickle {
+            bytes: &bytes,
+            piece: 2,
+        };
         let mut reader = MessageReader::default();
         assert_eq!(reader.next_frame(&mut stream).unwrap(), (1, vec![1, 2, 3]));
         assert_eq!(reader.next_frame(&mut stream).unwrap(), (2, vec![]));

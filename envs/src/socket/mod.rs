@@ -13,8 +13,8 @@ use crate::env::{Env, EnvSpec, Step};
 use crate::logging::log_line;
 use crate::spaces::Space;
 use anyhow::{bail, Context, Result};
-use framing::{f32s, frame, MessageReader, ReadError};
 pub use framing::MAX_MESSAGE_BYTES;
+use framing::{f32s, frame, MessageReader, ReadError};
 use serde_json::{json, Value};
 use std::io::Write;
 use std::net::{TcpListener, TcpStream};
@@ -174,7 +174,9 @@ impl SocketEnv {
     fn lost_client(&mut self) -> Result<()> {
         self.connection = None;
         if !self.options.reconnect {
-            return Err(self.problem("the client disconnected (start with --reconnect to wait for it)"));
+            return Err(
+                self.problem("the client disconnected (start with --reconnect to wait for it)")
+            );
         }
         log_line(&format!(
             "socket env on port {}: client disconnected; its episode ends as truncated and the port waits for a reconnect",
@@ -199,7 +201,11 @@ fn wait_for_client(
 ) -> Result<(Connection, Handshake)> {
     log_line(&format!(
         "socket env: waiting for client on port {port}{}",
-        if expected.is_some() { " to reconnect" } else { "" }
+        if expected.is_some() {
+            " to reconnect"
+        } else {
+            ""
+        }
     ));
     let (stream, peer) = listener
         .accept()
@@ -265,7 +271,9 @@ fn parse_handshake(value: &Value) -> Result<Handshake> {
     let framing = match value.get("binaryVersion") {
         None => Framing::Json,
         Some(v) if v.as_u64() == Some(BINARY_VERSION) => Framing::Binary,
-        Some(v) => bail!("binaryVersion {v} is not supported; this server speaks version {BINARY_VERSION}"),
+        Some(v) => {
+            bail!("binaryVersion {v} is not supported; this server speaks version {BINARY_VERSION}")
+        }
     };
     Ok(Handshake {
         action_count: count("actionCount")?,
@@ -290,7 +298,10 @@ fn json_floats(value: &Value, key: &str) -> Result<Vec<f32>, String> {
 fn shorten(value: &Value) -> String {
     let text = value.to_string();
     if text.len() > 200 {
-        format!("{}...", &text[..text.char_indices().nth(200).map_or(text.len(), |(i, _)| i)])
+        format!(
+            "{}...",
+            &text[..text.char_indices().nth(200).map_or(text.len(), |(i, _)| i)]
+        )
     } else {
         text
     }
