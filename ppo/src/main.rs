@@ -283,7 +283,19 @@ fn train(config: &Config) -> Result<()> {
         .map(|frequency| next_multiple(global_step, frequency))
         .unwrap_or(u64::MAX);
 
+    // What a saved model says about itself.
+    let info = |global_step, normalizer: &Option<ObservationNormalizer>| checkpoint::ModelInfo {
+        env_id: spec.id.clone(),
+        obs_dim,
+        action_dim: action_space.policy_outputs(),
+        discrete: matches!(action_space, ActionSpace::Discrete { .. }),
+        global_step,
+        hyperparameters: hp.clone(),
+        observation_normalizer: normalizer.clone(),
+    };
+
     while global_step < hp.total_timesteps {
+        let iteration_start = global_step;
         if hp.anneal_learning_rate {
             agent.set_learning_rate(
                 hp.learning_rate * (1.0 - global_step as f64 / hp.total_timesteps as f64),
@@ -302,7 +314,33 @@ fn train(config: &Config) -> Result<()> {
                 &acting.values,
             );
             action_space.to_env(&acting.actions, &mut env_actions);
-            let step = vec_env.step(&env_actions)?;
+            let step = match vec_env.step(&env_actions) {
+                Ok(step) => step,
+                // An env failure (a socket client's bad message, say) must not cost what was learned: save
+                // the state of the last finished iteration (this rollout is lost).
+                Err(error) if config.save_model => {
+                    let counters = checkpoint::Counters {
+                        global_step: iteration_start,
+                        nr_updates,
+                        nr_iterations,
+                        nr_episodes: logger.nr_episodes(),
+                        best_recent_return,
+                    };
+                    checkpoint::save_latest_state(
+                        &models.join("latest"),
+                        &mut agent,
+                        &info(iteration_start, &obs_normalizer),
+                        &counters,
+                        &rng,
+                        reward_normalizer.as_ref(),
+                    )?;
+                    return Err(error.context(format!(
+                        "training stopped at step {iteration_start}; models/latest holds it: `--resume {}` continues",
+                        logger.run_dir().display()
+                    )));
+                }
+                Err(error) => return Err(error),
+            };
             global_step += nr_envs as u64;
             rewards.copy_from_slice(&step.rewards);
             if let Some(normalizer) = &mut reward_normalizer {
@@ -389,41 +427,32 @@ fn train(config: &Config) -> Result<()> {
 
         // Save: the best model by the mean return of the last 100 episodes, and the latest periodically.
         let started = Instant::now();
-        let info = |global_step| checkpoint::ModelInfo {
-            env_id: spec.id.clone(),
-            obs_dim,
-            action_dim: action_space.policy_outputs(),
-            discrete: matches!(action_space, ActionSpace::Discrete { .. }),
-            global_step,
-            hyperparameters: hp.clone(),
-            observation_normalizer: obs_normalizer.clone(),
-        };
         if config.save_model {
             if let Some(recent) = logger.recent_return() {
                 if recent > best_recent_return {
                     best_recent_return = recent;
-                    checkpoint::save(&models.join("best"), &agent, &info(global_step))?;
+                    checkpoint::save(
+                        &models.join("best"),
+                        &agent,
+                        &info(global_step, &obs_normalizer),
+                    )?;
                 }
             }
             if global_step >= next_latest || global_step >= hp.total_timesteps {
-                let (rng_seed, rng_stream, rng_word_pos) = checkpoint::TrainingState::capture(&rng);
-                let state = checkpoint::TrainingState {
+                let counters = checkpoint::Counters {
                     global_step,
                     nr_updates,
                     nr_iterations,
                     nr_episodes: logger.nr_episodes(),
                     best_recent_return,
-                    rng_seed,
-                    rng_stream,
-                    rng_word_pos,
-                    optimizer_steps: [agent.policy_optimizer.steps, agent.critic_optimizer.steps],
-                    reward_normalizer: reward_normalizer.clone(),
                 };
-                checkpoint::save_latest(
+                checkpoint::save_latest_state(
                     &models.join("latest"),
                     &mut agent,
-                    &info(global_step),
-                    &state,
+                    &info(global_step, &obs_normalizer),
+                    &counters,
+                    &rng,
+                    reward_normalizer.as_ref(),
                 )?;
                 next_latest = next_multiple(global_step, config.save_latest_frequency);
             }

@@ -204,6 +204,43 @@ pub fn save_latest(
     write_atomically(dir, STATE, |path| Ok(std::fs::write(path, &text)?))
 }
 
+/// The counters a latest checkpoint records.
+pub struct Counters {
+    pub global_step: u64,
+    pub nr_updates: u64,
+    pub nr_episodes: u64,
+    pub best_recent_return: f64,
+}
+
+/// Writes the latest checkpoint of the run as it stands: the model, Adam's moments, the counters, the
+/// random generator's position and, if given, the replay buffer.
+pub fn save_latest_state(
+    dir: &Path,
+    agent: &mut Agent,
+    info: &ModelInfo,
+    counters: &Counters,
+    rng: &rand_chacha::ChaCha8Rng,
+    buffer: Option<&crate::replay_buffer::ReplayBuffer>,
+) -> Result<()> {
+    let (rng_seed, rng_stream, rng_word_pos) = TrainingState::capture(rng);
+    let state = TrainingState {
+        global_step: counters.global_step,
+        nr_updates: counters.nr_updates,
+        nr_episodes: counters.nr_episodes,
+        best_recent_return: counters.best_recent_return,
+        rng_seed,
+        rng_stream,
+        rng_word_pos,
+        optimizer_steps: [
+            agent.policy_optimizer.steps,
+            agent.critic_optimizer.steps,
+            agent.alpha_optimizer.steps,
+        ],
+        replay_buffer_next: buffer.map(|b| b.write_position()),
+    };
+    save_latest(dir, agent, info, &state, buffer)
+}
+
 /// Writes `name` in `dir` through a temporary file, so a kill mid-write leaves the previous version.
 fn write_atomically(dir: &Path, name: &str, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let tmp = dir.join(format!("{name}.tmp"));

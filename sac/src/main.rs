@@ -215,6 +215,15 @@ fn train(config: &Config) -> Result<()> {
         .unwrap_or(u64::MAX);
     let (mut acting_time, mut optimizing_time) = (0.0, 0.0);
 
+    // What a saved model says about itself.
+    let info = |global_step| checkpoint::ModelInfo {
+        env_id: spec.id.clone(),
+        obs_dim,
+        action_dim,
+        global_step,
+        hyperparameters: hp.clone(),
+    };
+
     while global_step < hp.total_timesteps {
         // Act: uniform random actions until learning starts, then samples of the policy.
         let started = Instant::now();
@@ -227,7 +236,32 @@ fn train(config: &Config) -> Result<()> {
                 .for_each(|a| *a = rng.random_range(-1.0..=1.0));
         }
         rescale(&policy_actions, &bounds, &mut env_actions);
-        let step = vec_env.step(&env_actions)?;
+        let step = match vec_env.step(&env_actions) {
+            Ok(step) => step,
+            // An env failure (a socket client's bad message, say) must not cost what was learned.
+            Err(error) if config.save_model => {
+                let counters = checkpoint::Counters {
+                    global_step,
+                    nr_updates,
+                    nr_episodes: logger.nr_episodes(),
+                    best_recent_return,
+                };
+                let saved_buffer = config.save_replay_buffer.then_some(&buffer);
+                checkpoint::save_latest_state(
+                    &models.join("latest"),
+                    &mut agent,
+                    &info(global_step),
+                    &counters,
+                    &rng,
+                    saved_buffer,
+                )?;
+                return Err(error.context(format!(
+                    "training stopped at step {global_step}; models/latest holds it: `--resume {}` continues",
+                    logger.run_dir().display()
+                )));
+            }
+            Err(error) => return Err(error),
+        };
         global_step += nr_envs as u64;
 
         // Store: the true next observation, so a truncated episode bootstraps from where it really ended.
@@ -283,13 +317,6 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Save: the best model by the mean return of the last 100 episodes, and the latest periodically.
-        let info = |global_step| checkpoint::ModelInfo {
-            env_id: spec.id.clone(),
-            obs_dim,
-            action_dim,
-            global_step,
-            hyperparameters: hp.clone(),
-        };
         if config.save_model && learning && episodes_ended {
             if let Some(recent) = logger.recent_return() {
                 if recent > best_recent_return {
@@ -299,28 +326,19 @@ fn train(config: &Config) -> Result<()> {
             }
         }
         if config.save_model && (global_step >= next_latest || global_step >= hp.total_timesteps) {
-            let (rng_seed, rng_stream, rng_word_pos) = checkpoint::TrainingState::capture(&rng);
-            let state = checkpoint::TrainingState {
+            let counters = checkpoint::Counters {
                 global_step,
                 nr_updates,
                 nr_episodes: logger.nr_episodes(),
                 best_recent_return,
-                rng_seed,
-                rng_stream,
-                rng_word_pos,
-                optimizer_steps: [
-                    agent.policy_optimizer.steps,
-                    agent.critic_optimizer.steps,
-                    agent.alpha_optimizer.steps,
-                ],
-                replay_buffer_next: config.save_replay_buffer.then(|| buffer.write_position()),
             };
             let saved_buffer = config.save_replay_buffer.then_some(&buffer);
-            checkpoint::save_latest(
+            checkpoint::save_latest_state(
                 &models.join("latest"),
                 &mut agent,
                 &info(global_step),
-                &state,
+                &counters,
+                &rng,
                 saved_buffer,
             )?;
             next_latest += config.save_latest_frequency;

@@ -65,3 +65,88 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
     std::fs::remove_dir_all(&runs).unwrap();
 }
+
+/// A client that serves `good_steps` valid steps (3 observations, 1 action, episodes of 200 steps) and then
+/// a malformed reply.
+fn faulty_client(port: u16, good_steps: usize) -> std::thread::JoinHandle<()> {
+    use std::io::{BufRead, BufReader, Write};
+    std::thread::spawn(move || {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        let mut stream = loop {
+            match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                Ok(stream) => break stream,
+                Err(_) if std::time::Instant::now() < deadline => {
+                    std::thread::sleep(std::time::Duration::from_millis(50))
+                }
+                Err(e) => panic!("connecting: {e}"),
+            }
+        };
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        stream
+            .write_all(br#"{"actionCount": 1, "observationCount": 3}{"observation": [1, 0, 0]}"#)
+            .unwrap();
+        let mut action = Vec::new();
+        for step in 1..=good_steps {
+            // Actions are `{"action":[x]}`: read up to the closing brace.
+            action.clear();
+            if reader.read_until(b'}', &mut action).unwrap_or(0) == 0 {
+                return;
+            }
+            let truncated = step % 200 == 0;
+            let reply = format!(
+                r#"{{"observation": [1, 0, {step}], "reward": -1.0, "terminated": false, "truncated": {truncated}}}"#
+            );
+            stream.write_all(reply.as_bytes()).unwrap();
+            if truncated {
+                stream.write_all(br#"{"observation": [1, 0, 0]}"#).unwrap();
+            }
+        }
+        action.clear();
+        let _ = reader.read_until(b'}', &mut action);
+        let _ = stream.write_all(br#"{"observation": [1, 0, oops]}"#);
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    })
+}
+
+#[test]
+fn a_malformed_reply_stops_training_with_the_port_named_and_the_model_saved() {
+    let runs = std::env::temp_dir().join(format!("rlx-socket-fault-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&runs);
+    let port = free_port();
+    let client = faulty_client(port, 1500);
+    let output = Command::new(binary("sac", "sac"))
+        .args([
+            "--env",
+            "socket",
+            "--ip",
+            "127.0.0.1",
+            "--port",
+            &port.to_string(),
+        ])
+        .args(["--total-timesteps", "5000", "--learning-starts", "1000"])
+        .args(["--nr-hidden-units", "16", "--save-model"])
+        .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
+        .output()
+        .unwrap();
+    client.join().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains(&format!("socket env on port {port}: malformed"))
+            && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            runs.join("placeholder/placeholder/run/models/latest/training_state.json"),
+        )
+        .expect("models/latest was written when the env failed"),
+    )
+    .unwrap();
+    assert_eq!(state["global_step"], 1500);
+    assert_eq!(state["nr_updates"], 500);
+    std::fs::remove_dir_all(&runs).unwrap();
+}
