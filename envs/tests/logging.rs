@@ -162,3 +162,26 @@ fn a_resumed_run_keeps_rows_up_to_its_checkpoint_and_appends() {
     assert!(csv.lines().last().unwrap().contains("0.125"), "{csv}");
     std::fs::remove_dir_all(&runs).unwrap();
 }
+
+#[test]
+fn env_infos_of_every_copy_count_towards_the_logged_mean() {
+    let runs = temp_runs_dir("env-infos");
+    let mut logger = Logger::create(&run_args(&runs, false), &serde_json::json!({}), 10).unwrap();
+    let names = ["speed".to_string(), "height".to_string()];
+    // Two copies per step: (speed, height) = (1, 10) and (3, 30), then (5, 50) and (7, 70).
+    logger.add_env_infos(&names, &[1.0, 10.0, 3.0, 30.0]);
+    logger.add_env_infos(&names, &[5.0, 50.0, 7.0, 70.0]);
+    logger.write(2).unwrap();
+    let text = std::fs::read_to_string(logger.run_dir().join("progress.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let value = |tag: &str| -> f64 {
+        row[header.iter().position(|h| *h == tag).unwrap()]
+            .parse()
+            .unwrap()
+    };
+    assert_eq!(value("env_info/speed"), 4.0);
+    assert_eq!(value("env_info/height"), 40.0);
+    std::fs::remove_dir_all(&runs).unwrap();
+}

@@ -367,13 +367,7 @@ fn train(config: &Config) -> Result<()> {
                 }
             }
 
-            for (name, value) in spec
-                .info_names
-                .iter()
-                .zip(step.infos.chunks(spec.info_names.len().max(1)).flatten())
-            {
-                logger.add(&format!("env_info/{name}"), *value);
-            }
+            logger.add_env_infos(&spec.info_names, &step.infos);
             logger.add_episodes(&step.episodes);
             observations.copy_from_slice(&step.observations);
             if let Some(normalizer) = &mut obs_normalizer {

@@ -274,13 +274,7 @@ fn train(config: &Config) -> Result<()> {
                 step.terminated[i],
             );
         }
-        for (name, value) in spec
-            .info_names
-            .iter()
-            .zip(step.infos.chunks(spec.info_names.len().max(1)).flatten())
-        {
-            logger.add(&format!("env_info/{name}"), *value);
-        }
+        logger.add_env_infos(&spec.info_names, &step.infos);
         logger.add_episodes(&step.episodes);
         let episodes_ended = !step.episodes.is_empty();
         observations.copy_from_slice(&step.observations);

@@ -94,6 +94,8 @@ pub struct Logger {
     /// Sum and count of each metric added since the last write.
     pending: BTreeMap<String, (f64, u64)>,
     recent_returns: VecDeque<f64>,
+    /// `env_info/<name>` for each info name, formatted once.
+    env_info_tags: Vec<String>,
     nr_episodes: u64,
     total_timesteps: u64,
     started: Instant,
@@ -170,6 +172,7 @@ impl Logger {
             tensorboard,
             pending: BTreeMap::new(),
             recent_returns: VecDeque::with_capacity(RECENT_EPISODES),
+            env_info_tags: Vec::new(),
             nr_episodes,
             total_timesteps,
             started: now,
@@ -197,6 +200,24 @@ impl Logger {
                 self.pending.insert(tag.to_string(), (value, 1));
             }
         }
+    }
+
+    /// Adds one vector step's env info values as `env_info/<name>`: `values` holds `names.len()` values per
+    /// env copy, and every copy's values count towards the logged mean.
+    pub fn add_env_infos(&mut self, names: &[String], values: &[f64]) {
+        if names.is_empty() {
+            return;
+        }
+        if self.env_info_tags.len() != names.len() {
+            self.env_info_tags = names.iter().map(|n| format!("env_info/{n}")).collect();
+        }
+        let tags = std::mem::take(&mut self.env_info_tags);
+        for copy in values.chunks_exact(names.len()) {
+            for (tag, value) in tags.iter().zip(copy) {
+                self.add(tag, *value);
+            }
+        }
+        self.env_info_tags = tags;
     }
 
     /// Adds finished training episodes as `rollout/episode_return` and `rollout/episode_length`.
