@@ -4,7 +4,7 @@
 //! with Gymnasium's reset (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of
 //! states.
 //!
-//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000`
+//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000 [COPIES]`
 
 use anyhow::{Context, Result};
 use envs::mujoco::Simulation;
@@ -20,9 +20,16 @@ fn main() -> Result<()> {
         .map(|s| s.parse())
         .transpose()?
         .unwrap_or(100_000);
-    let mut sim = Simulation::load(xml, frame_skip).context("loading the model")?;
-    sim.rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let ranges = sim.model.actuator_ctrlrange().to_vec();
+    // Several simulations stepped in turn, as a vector env's copies are (their data competes for cache).
+    let copies: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let mut sims = (0..copies.max(1))
+        .map(|i| {
+            let mut sim = Simulation::load(xml, frame_skip).context("loading the model")?;
+            sim.rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+            Ok(sim)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let ranges = sims[0].model.actuator_ctrlrange().to_vec();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let controls: Vec<f64> = (0..1024 * ranges.len())
         .map(|i| {
@@ -36,30 +43,32 @@ fn main() -> Result<()> {
         let qvel = sim.qvel_with_uniform_noise(0.01);
         sim.set_state(&qpos, &qvel);
     };
-    reset(&mut sim);
+    sims.iter_mut().for_each(reset);
     let falls = xml.starts_with("humanoid");
-    let (mut episode_steps, mut episodes) = (0, 0);
+    let mut episode_steps = vec![0; sims.len()];
+    let mut episodes = 0;
     let start = Instant::now();
     for step in 0..steps {
-        let batch = step % 1024;
+        let (i, batch) = (step % sims.len(), step % 1024);
+        let sim = &mut sims[i];
         sim.data
             .ctrl_mut()
             .copy_from_slice(&controls[batch * ranges.len()..(batch + 1) * ranges.len()]);
         for _ in 0..frame_skip {
             sim.data.step();
         }
-        episode_steps += 1;
+        episode_steps[i] += 1;
         let z = sim.data.qpos()[2];
-        if (falls && !(1.0 < z && z < 2.0)) || episode_steps == 1000 {
-            reset(&mut sim);
-            (episode_steps, episodes) = (0, episodes + 1);
+        if (falls && !(1.0 < z && z < 2.0)) || episode_steps[i] == 1000 {
+            reset(sim);
+            (episode_steps[i], episodes) = (0, episodes + 1);
         }
     }
     let seconds = start.elapsed().as_secs_f64();
     println!(
         "{}",
-        serde_json::json!({"model": xml, "frame_skip": frame_skip, "env_steps": steps, "episodes": episodes,
-                           "seconds": seconds, "steps_per_second": steps as f64 / seconds})
+        serde_json::json!({"model": xml, "frame_skip": frame_skip, "copies": sims.len(), "env_steps": steps,
+                           "episodes": episodes, "seconds": seconds, "steps_per_second": steps as f64 / seconds})
     );
     Ok(())
 }
