@@ -4,7 +4,8 @@
 Reads DIR/{rlx,sb3}-ENV-SEED.csv (columns `step` and `rollout/episode_return`: the mean return of the training
 episodes that ended in each log interval). The final return of a run is the mean of its rows in the last 10% of
 its steps; the table gives the mean over seeds and the seeds' range, and whether rlx-rs's mean lies within
-SB3's range. Usage: plot_comparison.py DIR OUT_PNG TITLE ENV [ENV ...]
+SB3's range (or above or below it); also each implementation's mean over the whole run (all rows, all seeds: the area under the
+curve, which is less noisy than the final rows). Usage: plot_comparison.py DIR OUT_PNG TITLE ENV [ENV ...]
 """
 
 import csv
@@ -39,8 +40,9 @@ def final_return(steps, returns):
 def main():
     folder, out_png, title, envs = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
     figure, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
-    print(f"| env | implementation | seeds | final return, mean | final return, seed range | within SB3's range |")
-    print("|---|---|---|---|---|---|")
+    print("| env | implementation | seeds | final return, mean | final return, seed range | within SB3's range "
+          "| whole-run mean |")
+    print("|---|---|---|---|---|---|---|")
     for axis, env in zip(axes[0], envs):
         sb3_range = None
         for impl, label, colour in (("sb3", "SB3", "tab:blue"), ("rlx", "rlx-rs", "tab:orange")):
@@ -60,9 +62,11 @@ def main():
             if impl == "sb3":
                 sb3_range = (min(finals), max(finals))
             elif sb3_range is not None:
-                within = "yes" if sb3_range[0] <= finals_mean <= sb3_range[1] else "no"
+                low, high = sb3_range
+                within = "yes" if low <= finals_mean <= high else ("above" if finals_mean > high else "below")
+            rows = [r for _, curve in curves for r in curve[:length] if not math.isnan(r)]
             print(f"| {env} | {label} | {len(finals)} | {finals_mean:.0f} | {min(finals):.0f} .. {max(finals):.0f} "
-                  f"| {within} |")
+                  f"| {within} | {sum(rows) / len(rows):.0f} |")
         axis.set_title(f"{env}: {title}")
         axis.set_xlabel("env steps")
         axis.set_ylabel("training episode return")
