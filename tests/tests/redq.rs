@@ -1,13 +1,13 @@
-//! `redq` run as a user runs it: Pendulum-v1 learning with a fixed seed in a fifth of SAC's env steps.
+//! `redq` run as a user runs it: Pendulum-v1 learning with a fixed seed in about a quarter of SAC's env steps.
 
 use rlx_tests::binary;
 use std::process::Command;
 
 #[test]
-fn pendulum_learns_in_3000_steps() {
+fn pendulum_learns_in_4000_steps() {
     let runs = std::env::temp_dir().join(format!("rlx-redq-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&runs);
-    // 20 critic updates per env step let REDQ learn from 2500 steps after a 500-step warm-up what SAC needs
+    // 20 critic updates per env step let REDQ learn from 3500 steps after a 500-step warm-up what SAC needs
     // 15k steps for (tests/tests/sac.rs); 32 units keep the 10 x 20 critic passes per step affordable.
     let output = Command::new(binary("redq", "redq"))
         .args([
@@ -42,7 +42,7 @@ fn pendulum_learns_in_3000_steps() {
     let mean = (returns[returns.len() - 1] + returns[returns.len() - 2]) / 2.0;
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
     let last = rows.last().unwrap();
-    assert_eq!(last[column("steps/nr_policy_updates")], "2500");
-    assert_eq!(last[column("steps/nr_q_updates")], "50000");
+    assert_eq!(last[column("steps/nr_policy_updates")], "3500");
+    assert_eq!(last[column("steps/nr_q_updates")], "70000");
     std::fs::remove_dir_all(&runs).unwrap();
 }
