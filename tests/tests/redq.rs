@@ -16,7 +16,7 @@ fn pendulum_learns_in_4000_steps() {
             "--seed",
             "1",
             "--total-timesteps",
-            "3000",
+            "4000",
         ])
         .args(["--learning-starts", "500", "--nr-hidden-units", "32"])
         .args(["--logging-frequency", "1000"])
