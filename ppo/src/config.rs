@@ -28,8 +28,9 @@ pub struct Config {
     /// minibatch shuffles.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder.
-    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub save_model: bool,
     /// Write `models/latest` after the first iteration that ends at or past every multiple of this many env
     /// steps (and at the end), with `--save-model`.

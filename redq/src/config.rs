@@ -27,8 +27,9 @@ pub struct Config {
     /// Seed of everything random: env copy i gets seed + i, the networks' init, exploration and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder.
-    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub save_model: bool,
     /// Write `models/latest` every this many env steps (and at the end), with `--save-model`.
     #[arg(long, default_value_t = 50_000)]

@@ -11,6 +11,7 @@ mod replay_buffer;
 mod sac;
 
 use anyhow::{bail, Context, Result};
+use clap::parser::ValueSource;
 use clap::{CommandFactory, FromArgMatches};
 use config::{Config, Mode};
 use envs::logging::{log_line, Logger};
@@ -52,7 +53,12 @@ fn run() -> Result<()> {
             Ok(())
         }
         Mode::Train => train(&config),
-        Mode::Test => test(&config),
+        Mode::Test => {
+            // Saving is on by default for training; in test mode only an explicit --save-model is a mistake.
+            let save_model_given =
+                matches.value_source("save_model") == Some(ValueSource::CommandLine);
+            test(&config, save_model_given)
+        }
     }
 }
 
@@ -425,13 +431,13 @@ fn mean(values: &[f64]) -> f64 {
 }
 
 /// `--mode test`: deterministic episodes of a loaded model, `Episode i - Return: x` each, then the summary.
-fn test(config: &Config) -> Result<()> {
+fn test(config: &Config, save_model_given: bool) -> Result<()> {
     let Some(dir) = &config.load_model else {
         bail!(
             "--mode test needs --load-model PATH (a models/best or models/latest folder of a run)"
         );
     };
-    if config.save_model || config.run.track_tb {
+    if (save_model_given && config.save_model) || config.run.track_tb {
         bail!("--mode test writes nothing: drop --save-model and --track-tb");
     }
     let mut env = config.env.make_one(0)?;
