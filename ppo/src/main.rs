@@ -10,6 +10,7 @@ mod normalization;
 mod optimizer;
 mod ppo;
 mod rollout_buffer;
+mod tanh;
 
 use anyhow::{bail, Context, Result};
 use clap::parser::ValueSource;

@@ -3,6 +3,7 @@
 //! optimiser and the checkpoint use.
 
 use crate::fused_linear::FusedLinear;
+use crate::tanh::Tanh;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
@@ -115,7 +116,7 @@ impl Mlp {
                 layer.forward(&h)?
             };
             if i + 1 < self.layers.len() {
-                h = h.tanh()?;
+                h = h.apply_op1(Tanh)?;
             }
         }
         Ok(h)
