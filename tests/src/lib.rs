@@ -53,3 +53,40 @@ pub fn run_envs(args: &[&str]) -> Output {
         .output()
         .expect("running envs")
 }
+
+/// The `progress.csv` of the run named `run` in `runs` (default project and experiment folders), as
+/// column name -> the column's cells, one per logged row.
+pub fn progress(runs: &std::path::Path) -> std::collections::BTreeMap<String, Vec<String>> {
+    let path = runs.join("placeholder/placeholder/run/progress.csv");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .expect("a header row")
+        .split(',')
+        .map(String::from)
+        .collect();
+    let mut columns: std::collections::BTreeMap<String, Vec<String>> =
+        header.iter().map(|h| (h.clone(), Vec::new())).collect();
+    for line in lines {
+        for (name, cell) in header.iter().zip(line.split(',')) {
+            columns
+                .get_mut(name)
+                .expect("a header name")
+                .push(cell.to_string());
+        }
+    }
+    columns
+}
+
+/// Pendulum-v1 ends every episode at 200 steps, so with a log row every 1000 steps the last two rows of
+/// `rollout/episode_return` hold exactly the last 10 training episodes: their mean.
+pub fn last_10_pendulum_episodes(runs: &std::path::Path) -> f64 {
+    let returns = &progress(runs)["rollout/episode_return"];
+    let last: Vec<f64> = returns[returns.len() - 2..]
+        .iter()
+        .map(|r| r.parse().expect("a logged return"))
+        .collect();
+    (last[0] + last[1]) / 2.0
+}

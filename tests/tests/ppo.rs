@@ -1,8 +1,7 @@
 //! `ppo` run as a user runs it: learning on real envs (discrete and continuous) with fixed seeds,
 //! determinism, saved models and test mode, resume after a kill, and clear errors for bad input.
 
-use rlx_tests::binary;
-use std::collections::BTreeMap;
+use rlx_tests::{binary, progress};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -31,22 +30,6 @@ fn train(runs: &Path, args: &[&str]) -> String {
         String::from_utf8_lossy(&output.stderr)
     );
     String::from_utf8(output.stdout).unwrap()
-}
-
-/// progress.csv as (column -> values per row).
-fn progress(runs: &Path) -> BTreeMap<String, Vec<String>> {
-    let text =
-        std::fs::read_to_string(runs.join("placeholder/placeholder/run/progress.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
-    let mut columns: BTreeMap<String, Vec<String>> =
-        header.iter().map(|h| (h.clone(), Vec::new())).collect();
-    for line in lines {
-        for (name, cell) in header.iter().zip(line.split(',')) {
-            columns.get_mut(name).unwrap().push(cell.to_string());
-        }
-    }
-    columns
 }
 
 /// The mean return of the last 10 training episodes, from the run's final line.

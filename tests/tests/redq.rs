@@ -1,6 +1,6 @@
 //! `redq` run as a user runs it: Pendulum-v1 learning with a fixed seed in about a quarter of SAC's env steps.
 
-use rlx_tests::binary;
+use rlx_tests::{binary, last_10_pendulum_episodes, progress};
 use std::process::Command;
 
 #[test]
@@ -28,21 +28,10 @@ fn pendulum_learns_in_4000_steps() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    let text =
-        std::fs::read_to_string(runs.join("placeholder/placeholder/run/progress.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    // Pendulum's episodes are 200 steps, so the last two rows hold the last 10 episodes.
-    let returns: Vec<f64> = rows
-        .iter()
-        .map(|r| r[column("rollout/episode_return")].parse().unwrap())
-        .collect();
-    let mean = (returns[returns.len() - 1] + returns[returns.len() - 2]) / 2.0;
+    let mean = last_10_pendulum_episodes(&runs);
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
-    let last = rows.last().unwrap();
-    assert_eq!(last[column("steps/nr_policy_updates")], "3500");
-    assert_eq!(last[column("steps/nr_q_updates")], "70000");
+    let columns = progress(&runs);
+    assert_eq!(columns["steps/nr_policy_updates"].last().unwrap(), "3500");
+    assert_eq!(columns["steps/nr_q_updates"].last().unwrap(), "70000");
     std::fs::remove_dir_all(&runs).unwrap();
 }

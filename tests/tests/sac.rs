@@ -1,8 +1,7 @@
 //! `sac` run as a user runs it: learning on real envs with fixed seeds, determinism, saved models and test
 //! mode, and clear errors for bad input.
 
-use rlx_tests::binary;
-use std::collections::BTreeMap;
+use rlx_tests::{binary, last_10_pendulum_episodes, progress};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -31,33 +30,6 @@ fn train(runs: &Path, args: &[&str]) {
     );
 }
 
-/// progress.csv as (column -> values per row).
-fn progress(runs: &Path) -> BTreeMap<String, Vec<String>> {
-    let text =
-        std::fs::read_to_string(runs.join("placeholder/placeholder/run/progress.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
-    let mut columns: BTreeMap<String, Vec<String>> =
-        header.iter().map(|h| (h.clone(), Vec::new())).collect();
-    for line in lines {
-        for (name, cell) in header.iter().zip(line.split(',')) {
-            columns.get_mut(name).unwrap().push(cell.to_string());
-        }
-    }
-    columns
-}
-
-/// Pendulum-v1 ends every episode at 200 steps, so with a log row every 1000 steps the last two rows hold
-/// exactly the last 10 training episodes.
-fn last_10_episode_mean(runs: &Path) -> f64 {
-    let returns = &progress(runs)["rollout/episode_return"];
-    let last: Vec<f64> = returns[returns.len() - 2..]
-        .iter()
-        .map(|r| r.parse().unwrap())
-        .collect();
-    (last[0] + last[1]) / 2.0
-}
-
 /// 15k steps, RL-X's defaults but 64 hidden units (the paper's benchmark width; 256 units learn as well
 /// and take 5x longer on CI's two cores).
 fn pendulum_learns(seed: &str) {
@@ -77,7 +49,7 @@ fn pendulum_learns(seed: &str) {
             "1000",
         ],
     );
-    let mean = last_10_episode_mean(&runs);
+    let mean = last_10_pendulum_episodes(&runs);
     assert!(
         mean >= -250.0,
         "seed {seed}: mean of the last 10 episodes {mean} < -250"

@@ -1,7 +1,7 @@
 //! `sac --env socket` trained end to end on Pendulum-v1 served by the Python Gymnasium client
 //! (`clients/python`, run from the test venv), reaching the threshold of the native Pendulum test.
 
-use rlx_tests::{binary, workspace_root};
+use rlx_tests::{binary, last_10_pendulum_episodes, workspace_root};
 use std::process::{Command, Stdio};
 
 /// A port nobody listens on right now.
@@ -49,19 +49,7 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     // sac's exit closes the connection, and the client exits on its own.
     assert!(client.wait().unwrap().success());
 
-    // Pendulum's episodes are 200 steps, so the last two log rows hold the last 10 episodes.
-    let text =
-        std::fs::read_to_string(runs.join("placeholder/placeholder/run/progress.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let column = header
-        .iter()
-        .position(|h| *h == "rollout/episode_return")
-        .unwrap();
-    let rows: Vec<f64> = lines
-        .map(|l| l.split(',').nth(column).unwrap().parse().unwrap())
-        .collect();
-    let mean = (rows[rows.len() - 1] + rows[rows.len() - 2]) / 2.0;
+    let mean = last_10_pendulum_episodes(&runs);
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
     std::fs::remove_dir_all(&runs).unwrap();
 }

@@ -1,6 +1,6 @@
 //! `tqc` run as a user runs it: Pendulum-v1 learning with a fixed seed, then test mode on the saved model.
 
-use rlx_tests::binary;
+use rlx_tests::{binary, last_10_pendulum_episodes, progress};
 use std::process::Command;
 
 #[test]
@@ -34,20 +34,10 @@ fn pendulum_learns_and_the_saved_model_tests() {
         String::from_utf8_lossy(&output.stderr)
     );
     let run = runs.join("placeholder/placeholder/run");
-    let text = std::fs::read_to_string(run.join("progress.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    // Pendulum's episodes are 200 steps, so the last two rows hold the last 10 episodes.
-    let returns: Vec<f64> = rows
-        .iter()
-        .map(|r| r[column("rollout/episode_return")].parse().unwrap())
-        .collect();
-    let mean = (returns[returns.len() - 1] + returns[returns.len() - 2]) / 2.0;
+    let mean = last_10_pendulum_episodes(&runs);
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
-    // The quantile critics' loss and values are logged under SAC's names.
-    assert!(!rows.last().unwrap()[column("loss/q_loss")].is_empty());
+    // The quantile critics' loss is logged under SAC's name.
+    assert!(!progress(&runs)["loss/q_loss"].last().unwrap().is_empty());
 
     let test = Command::new(binary("tqc", "tqc"))
         .args([
