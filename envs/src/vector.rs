@@ -260,6 +260,11 @@ impl VecEnv {
         self.copies.len()
     }
 
+    /// Seeds the next `reset`: copy `i` gets `seed + i`.
+    pub fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+    }
+
     /// Resets every copy, copy `i` with seed `seed + i`, and returns the first observations.
     pub fn reset(&mut self) -> Result<&[f32]> {
         for (i, copy) in self.copies.iter_mut().enumerate() {

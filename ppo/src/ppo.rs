@@ -178,9 +178,10 @@ impl Agent {
                 for &k in indices {
                     obs.extend_from_slice(&buffer.observations[k * obs_dim..(k + 1) * obs_dim]);
                     if discrete {
-                        let mut one_hot = vec![0.0f32; action_cols];
-                        one_hot[buffer.actions[k] as usize] = 1.0;
-                        actions.extend_from_slice(&one_hot);
+                        // The chosen action's one-hot row, written in place.
+                        let row = actions.len();
+                        actions.resize(row + action_cols, 0.0);
+                        actions[row + buffer.actions[k] as usize] = 1.0;
                     } else {
                         actions.extend_from_slice(&buffer.actions[k * width..(k + 1) * width]);
                     }
@@ -304,15 +305,21 @@ fn argmax(values: &[f32]) -> usize {
 /// Fraction of the returns' variance the values explain: 1 - Var(R - V) / Var(R) (1 is perfect, 0 is no
 /// better than a constant).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
-    let variance = |xs: &mut dyn Iterator<Item = f64>| {
-        let xs: Vec<f64> = xs.collect();
-        let mean = xs.iter().sum::<f64>() / xs.len().max(1) as f64;
-        xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len().max(1) as f64
-    };
-    let var_returns = variance(&mut returns.iter().map(|&r| f64::from(r)));
+    let as_f64: Vec<f64> = returns.iter().map(|&r| f64::from(r)).collect();
+    let residuals: Vec<f64> = returns
+        .iter()
+        .zip(values)
+        .map(|(&r, &v)| f64::from(r - v))
+        .collect();
+    let var_returns = variance(&as_f64);
     if var_returns == 0.0 {
         return f64::NAN;
     }
-    let var_residual = variance(&mut returns.iter().zip(values).map(|(&r, &v)| f64::from(r - v)));
-    1.0 - var_residual / var_returns
+    1.0 - variance(&residuals) / var_returns
+}
+
+fn variance(xs: &[f64]) -> f64 {
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n
 }

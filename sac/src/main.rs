@@ -194,11 +194,8 @@ fn train(config: &Config) -> Result<()> {
         None => (0, 0, f64::NEG_INFINITY),
         Some(state) => {
             rng = state.rng()?;
-            // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds
-            // (socket copies keep their clients: seeding is the clients' business).
-            if !config.env.is_socket() {
-                vec_env = config.env.make_vec(config.seed + state.global_step)?;
-            }
+            // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
+            vec_env.set_seed(config.seed + state.global_step);
             (
                 state.global_step,
                 state.nr_updates,

@@ -59,7 +59,6 @@ struct Handshake {
 struct Connection {
     stream: TcpStream,
     reader: MessageReader,
-    framing: Framing,
 }
 
 /// One env copy served by a client over TCP.
@@ -117,12 +116,12 @@ impl SocketEnv {
         anyhow::anyhow!("socket env on port {}: {what}", self.port)
     }
 
-    /// Reads the next message, JSON or binary by the connection's framing.
+    /// Reads the next message, JSON or binary as the handshake chose.
     fn read(&mut self, waiting_for: &str) -> Result<Option<Message>> {
         let port = self.port;
         let timeout = self.options.step_timeout;
         let connection = self.connection.as_mut().expect("connected");
-        let result = match connection.framing {
+        let result = match self.handshake.framing {
             Framing::Json => connection
                 .reader
                 .next_json(&mut connection.stream)
@@ -214,10 +213,10 @@ fn wait_for_client(
     stream
         .set_read_timeout(options.step_timeout)
         .with_context(|| format!("socket env on port {port}: setting the read timeout"))?;
+    // The handshake is JSON in both framings.
     let mut connection = Connection {
         stream,
         reader: MessageReader::default(),
-        framing: Framing::Json,
     };
     let value = match connection.reader.next_json(&mut connection.stream) {
         Ok(value) => value,
@@ -243,7 +242,6 @@ fn wait_for_client(
             );
         }
     }
-    connection.framing = handshake.framing;
     log_line(&format!(
         "socket env on port {port}: client {peer} connected ({} actions, {} observations, {})",
         handshake.action_count,
