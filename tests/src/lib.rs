@@ -90,3 +90,35 @@ pub fn last_10_pendulum_episodes(runs: &std::path::Path) -> f64 {
         .collect();
     (last[0] + last[1]) / 2.0
 }
+
+/// The returns of `--mode test`'s `Episode i - Return: x` lines.
+pub fn test_mode_returns(stdout: &str) -> Vec<f64> {
+    stdout
+        .lines()
+        .filter_map(|l| {
+            l.strip_prefix("Episode ")
+                .and_then(|rest| rest.split("Return: ").nth(1))
+        })
+        .map(|r| r.trim().parse().expect("a number after `Return: `"))
+        .collect()
+}
+
+/// Waits (at most 2 minutes) until the run in `run_dir` has a latest checkpoint at step `min_step` or
+/// later, and returns its step.
+pub fn wait_for_checkpoint(run_dir: &std::path::Path, min_step: u64) -> u64 {
+    let state_path = run_dir.join("models/latest/training_state.json");
+    let started = std::time::Instant::now();
+    loop {
+        let step = std::fs::read_to_string(&state_path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["global_step"].as_u64());
+        match step {
+            Some(step) if step >= min_step => return step,
+            _ if started.elapsed().as_secs() > 120 => {
+                panic!("no checkpoint past step {min_step} within 2 minutes")
+            }
+            _ => std::thread::sleep(std::time::Duration::from_millis(20)),
+        }
+    }
+}

@@ -1,7 +1,9 @@
 //! `sac` run as a user runs it: learning on real envs with fixed seeds, determinism, saved models and test
 //! mode, and clear errors for bad input.
 
-use rlx_tests::{binary, last_10_pendulum_episodes, progress};
+use rlx_tests::{
+    binary, last_10_pendulum_episodes, progress, test_mode_returns, wait_for_checkpoint,
+};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -120,14 +122,7 @@ fn inverted_pendulum_learns_to_balance_and_the_saved_model_tests() {
         String::from_utf8_lossy(&output.stderr)
     );
     let stdout = String::from_utf8(output.stdout).unwrap();
-    let episode_returns: Vec<f64> = stdout
-        .lines()
-        .filter_map(|l| {
-            l.strip_prefix("Episode ")
-                .and_then(|rest| rest.split("Return: ").nth(1))
-        })
-        .map(|r| r.trim().parse().unwrap())
-        .collect();
+    let episode_returns = test_mode_returns(&stdout);
     assert_eq!(episode_returns.len(), 3, "{stdout}");
     assert!(
         episode_returns.iter().all(|&r| r >= 60.0),
@@ -249,21 +244,7 @@ fn a_killed_run_resumes_from_its_latest_checkpoint() {
         .spawn()
         .unwrap();
     // Wait for a checkpoint past the warm-up, then SIGKILL: no chance to clean up.
-    let state_path = run_dir.join("models/latest/training_state.json");
-    let started = std::time::Instant::now();
-    let checkpoint_step = loop {
-        let step = std::fs::read_to_string(&state_path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| v["global_step"].as_u64());
-        match step {
-            Some(step) if step >= 2000 => break step,
-            _ if started.elapsed().as_secs() > 120 => {
-                panic!("no checkpoint past step 2000 within 2 minutes")
-            }
-            _ => std::thread::sleep(std::time::Duration::from_millis(20)),
-        }
-    };
+    let checkpoint_step = wait_for_checkpoint(&run_dir, 2000);
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(
