@@ -2,6 +2,7 @@
 //! passes. Weights are candle `Var`s; a network is a list of them in a fixed order, which is also the
 //! order the optimiser and the checkpoint use.
 
+use crate::ensemble_linear::EnsembleLinear;
 use crate::fused_linear::FusedLinear;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
@@ -38,15 +39,6 @@ impl Linear {
         Ok(x.apply_op3(self.weight.as_tensor(), self.bias.as_tensor(), FusedLinear)?)
     }
 
-    /// The same layer with its weights cut from the autograd graph: gradients flow to `x` only.
-    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        let (weight, bias) = (
-            self.weight.as_tensor().detach(),
-            self.bias.as_tensor().detach(),
-        );
-        Ok(x.apply_op3(&weight, &bias, FusedLinear)?)
-    }
-
     fn vars(&self) -> [&Var; 2] {
         [&self.weight, &self.bias]
     }
@@ -66,23 +58,15 @@ impl Mlp {
         Ok(Mlp { layers })
     }
 
-    fn run(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = if frozen {
-                layer.forward_frozen(&h)?
-            } else {
-                layer.forward(&h)?
-            };
+            h = layer.forward(&h)?;
             if i + 1 < self.layers.len() {
                 h = h.relu()?;
             }
         }
         Ok(h)
-    }
-
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, false)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -165,55 +149,131 @@ impl Policy {
     }
 }
 
-/// Q(obs, action): an MLP on their concatenation.
-pub struct Critic {
-    pub net: Mlp,
+/// One linear layer for each member of an ensemble, stacked: W (members, in, out), b (members, out).
+pub struct EnsembleLayer {
+    pub weight: Var,
+    pub bias: Var,
 }
 
-impl Critic {
+/// Units from which an ensemble layer splits its members over two threads (measured: below it, handing
+/// work to a thread costs more than it saves).
+const PARALLEL_ENSEMBLE_MIN_UNITS: usize = 128;
+
+/// The critic ensemble: `members` independent Q(obs, action) MLPs on the concatenation of their inputs,
+/// computed together (one op per layer for all members, see `ensemble_linear`).
+pub struct CriticEnsemble {
+    pub layers: Vec<EnsembleLayer>,
+    parallel: bool,
+}
+
+impl CriticEnsemble {
+    /// Each member initialised as its own PyTorch-default MLP, member after member.
     pub fn new(
+        members: usize,
         obs_dim: usize,
         action_dim: usize,
         hidden: usize,
         rng: &mut ChaCha8Rng,
         device: &Device,
-    ) -> Result<Critic> {
-        Ok(Critic {
-            net: Mlp::new(&[obs_dim + action_dim, hidden, hidden, 1], rng, device)?,
+    ) -> Result<CriticEnsemble> {
+        let sizes = [obs_dim + action_dim, hidden, hidden, 1];
+        let nets = (0..members)
+            .map(|_| Mlp::new(&sizes, rng, device))
+            .collect::<Result<Vec<_>>>()?;
+        let stack = |pick: &dyn Fn(&Linear) -> &Var, l: usize| -> Result<Var> {
+            let parts: Vec<&Tensor> = nets
+                .iter()
+                .map(|n| pick(&n.layers[l]).as_tensor())
+                .collect();
+            Ok(Var::from_tensor(&Tensor::stack(&parts, 0)?)?)
+        };
+        let layers = (0..sizes.len() - 1)
+            .map(|l| {
+                Ok(EnsembleLayer {
+                    weight: stack(&|layer| &layer.weight, l)?,
+                    bias: stack(&|layer| &layer.bias, l)?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(CriticEnsemble {
+            layers,
+            parallel: hidden >= PARALLEL_ENSEMBLE_MIN_UNITS,
         })
     }
 
-    /// Q values, (batch,).
-    pub fn forward(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        let input = Tensor::cat(&[obs, action], D::Minus1)?;
-        Ok(self.net.forward(&input)?.squeeze(D::Minus1)?)
+    pub fn members(&self) -> usize {
+        self.layers[0].weight.dim(0).expect("stacked weights")
     }
 
-    /// Q values whose gradient reaches the action but not the critic's weights (for the policy loss).
+    fn run(&self, layers: &[(Tensor, Tensor)], obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let mut h = Tensor::cat(&[obs, action], D::Minus1)?;
+        for (i, (weight, bias)) in layers.iter().enumerate() {
+            let op = EnsembleLinear {
+                relu: i + 1 < layers.len(),
+                parallel: self.parallel,
+            };
+            h = h.apply_op3(weight, bias, op)?;
+        }
+        Ok(h.squeeze(D::Minus1)?)
+    }
+
+    fn weights(&self, frozen: bool) -> Vec<(Tensor, Tensor)> {
+        self.layers
+            .iter()
+            .map(|l| {
+                let (w, b) = (l.weight.as_tensor(), l.bias.as_tensor());
+                if frozen {
+                    (w.detach(), b.detach())
+                } else {
+                    (w.clone(), b.clone())
+                }
+            })
+            .collect()
+    }
+
+    /// Every member's Q values, (members, batch).
+    pub fn forward(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        self.run(&self.weights(false), obs, action)
+    }
+
+    /// Q values whose gradient reaches the action but not the critics' weights (for the policy loss).
     pub fn forward_frozen(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        let input = Tensor::cat(&[obs, action], D::Minus1)?;
-        Ok(self.net.run(&input, true)?.squeeze(D::Minus1)?)
+        self.run(&self.weights(true), obs, action)
+    }
+
+    /// The Q values of the chosen members only, (chosen, batch), without gradients (for targets).
+    pub fn forward_members(&self, obs: &Tensor, action: &Tensor, chosen: &[u32]) -> Result<Tensor> {
+        let index = Tensor::from_slice(chosen, chosen.len(), obs.device())?;
+        let layers = self
+            .weights(true)
+            .into_iter()
+            .map(|(w, b)| Ok((w.index_select(&index, 0)?, b.index_select(&index, 0)?)))
+            .collect::<Result<Vec<_>>>()?;
+        self.run(&layers, obs, action)
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        self.net.vars()
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
+            .collect()
     }
 
-    /// A copy whose weights are separate variables (the target critic).
-    pub fn duplicate(&self) -> Result<Critic> {
+    /// A copy whose weights are separate variables (the target critics).
+    pub fn duplicate(&self) -> Result<CriticEnsemble> {
         let layers = self
-            .net
             .layers
             .iter()
             .map(|l| {
-                Ok(Linear {
+                Ok(EnsembleLayer {
                     weight: Var::from_tensor(&l.weight.as_tensor().copy()?)?,
                     bias: Var::from_tensor(&l.bias.as_tensor().copy()?)?,
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(Critic {
-            net: Mlp { layers },
+        Ok(CriticEnsemble {
+            layers,
+            parallel: self.parallel,
         })
     }
 }

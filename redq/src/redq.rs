@@ -3,19 +3,15 @@
 //! Q-Learning: Learning Fast Without a Model"), as RL-X implements it.
 
 use crate::config::{Hyperparameters, PolicyQ};
-use crate::networks::{batch, Critic, Policy};
+use crate::networks::{batch, CriticEnsemble, Policy};
 use crate::optimizer::{polyak_update, Adam};
 use crate::replay_buffer::Batch;
 use anyhow::Result;
-use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use rand::seq::index::sample as sample_indices;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-
-/// Critics at least this wide compute their gradients on two threads (sac measured the threshold).
-const PARALLEL_CRITICS_MIN_UNITS: usize = 128;
 
 /// Scalars of one update, for logging.
 #[derive(Clone, Copy, Debug, Default)]
@@ -34,8 +30,8 @@ pub struct UpdateMetrics {
 
 pub struct Agent {
     pub policy: Policy,
-    pub critics: Vec<Critic>,
-    pub target_critics: Vec<Critic>,
+    pub critics: CriticEnsemble,
+    pub target_critics: CriticEnsemble,
     /// log(alpha), the temperature's logarithm (learned; alpha = exp(log_alpha) stays positive).
     pub log_alpha: Var,
     pub policy_optimizer: Adam,
@@ -47,7 +43,6 @@ pub struct Agent {
     in_target_minimization_size: usize,
     policy_q: PolicyQ,
     action_dim: usize,
-    hidden_units: usize,
     device: Device,
 }
 
@@ -75,19 +70,13 @@ impl Agent {
                 hp.in_target_minimization_size
             );
         }
-        let critics = (0..nets)
-            .map(|_| Critic::new(obs_dim, action_dim, hidden, rng, &device))
-            .collect::<Result<Vec<_>>>()?;
-        let target_critics = critics
-            .iter()
-            .map(Critic::duplicate)
-            .collect::<Result<_>>()?;
+        let critics = CriticEnsemble::new(nets, obs_dim, action_dim, hidden, rng, &device)?;
+        let target_critics = critics.duplicate()?;
         // alpha starts at 1, as in RL-X.
         let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &device)?)?;
-        let critic_vars = critics.iter().flat_map(Critic::vars).collect();
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
-            critic_optimizer: Adam::new(critic_vars, hp.learning_rate),
+            critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),
             alpha_optimizer: Adam::new(vec![log_alpha.clone()], hp.learning_rate),
             policy,
             critics,
@@ -99,7 +88,6 @@ impl Agent {
             in_target_minimization_size: hp.in_target_minimization_size as usize,
             policy_q: hp.policy_q,
             action_dim,
-            hidden_units: hidden,
             device,
         })
     }
@@ -179,56 +167,30 @@ impl Agent {
                 .policy
                 .sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
             let next_action = next.action.detach();
-            let subset = sample_indices(
+            let subset: Vec<u32> = sample_indices(
                 rng,
-                self.target_critics.len(),
+                self.target_critics.members(),
                 self.in_target_minimization_size,
-            );
-            let mut next_q: Option<Tensor> = None;
-            for j in subset.iter() {
-                let q = self.target_critics[j].forward(&next_obs, &next_action)?;
-                next_q = Some(match next_q {
-                    None => q,
-                    Some(m) => m.minimum(&q)?,
-                });
-            }
-            let next_q = next_q.expect("at least one target critic");
+            )
+            .iter()
+            .map(|j| j as u32)
+            .collect();
+            let next_q = self
+                .target_critics
+                .forward_members(&next_obs, &next_action, &subset)?
+                .min(0)?;
             let soft_next_value = (next_q - (next.log_prob.detach() * alpha)?)?;
             let target_q =
                 (rewards + (not_terminated * soft_next_value)?.affine(self.gamma, 0.0)?)?.detach();
 
-            // Critic loss: the mean over the ensemble of each critic's squared error. The critics share no
-            // weights, so wide ones split their gradients over two threads.
-            let nets = self.critics.len() as f64;
-            let critic_loss = |critic: &Critic| -> Result<(Tensor, Tensor, GradStore)> {
-                let q = critic.forward(&obs, &actions)?;
-                let loss = (q.sub(&target_q)?.sqr()?.mean_all()? / nets)?;
-                let grads = loss.backward()?;
-                Ok((q, loss, grads))
-            };
-            let results: Vec<Result<(Tensor, Tensor, GradStore)>> =
-                if self.hidden_units >= PARALLEL_CRITICS_MIN_UNITS && self.critics.len() > 1 {
-                    let (first_half, second_half) = self.critics.split_at(self.critics.len() / 2);
-                    std::thread::scope(|scope| {
-                        let second =
-                            scope.spawn(|| second_half.iter().map(critic_loss).collect::<Vec<_>>());
-                        let mut results: Vec<_> = first_half.iter().map(critic_loss).collect();
-                        results.extend(second.join().expect("critic thread panicked"));
-                        results
-                    })
-                } else {
-                    self.critics.iter().map(critic_loss).collect()
-                };
-            let mut stores = Vec::with_capacity(results.len());
-            for (i, result) in results.into_iter().enumerate() {
-                let (q, loss, grads) = result?;
-                q_loss_sum += f64::from(loss.to_scalar::<f32>()?);
-                if i == 0 {
-                    q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
-                }
-                stores.push(grads);
-            }
-            critic_grad_norm_sum += self.critic_optimizer.step(&stores)?;
+            // Critic loss: the mean over the ensemble of each critic's squared error, (members, batch)
+            // against the shared target.
+            let q = self.critics.forward(&obs, &actions)?;
+            let critic_loss = q.broadcast_sub(&target_q)?.sqr()?.mean_all()?;
+            let grads = critic_loss.backward()?;
+            q_loss_sum += f64::from(critic_loss.to_scalar::<f32>()?);
+            q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
+            critic_grad_norm_sum += self.critic_optimizer.step(&[grads])?;
             self.update_targets()?;
         }
         let steps = batches.len() as f64;
@@ -238,19 +200,11 @@ impl Agent {
         let data = &batches[0];
         let obs = batch(&data.observations, obs_dim, &d)?;
         let sample = self.policy.sample(&obs, &self.noise(obs.dim(0)?, rng)?)?;
-        let mut q_pi: Option<Tensor> = None;
-        for critic in &self.critics {
-            let q = critic.forward_frozen(&obs, &sample.action)?;
-            q_pi = Some(match (q_pi, self.policy_q) {
-                (None, _) => q,
-                (Some(acc), PolicyQ::Mean) => (acc + q)?,
-                (Some(acc), PolicyQ::Min) => acc.minimum(&q)?,
-            });
-        }
-        let mut q_pi = q_pi.expect("at least one critic");
-        if self.policy_q == PolicyQ::Mean {
-            q_pi = (q_pi / self.critics.len() as f64)?;
-        }
+        let q_all = self.critics.forward_frozen(&obs, &sample.action)?;
+        let q_pi = match self.policy_q {
+            PolicyQ::Mean => q_all.mean(0)?,
+            PolicyQ::Min => q_all.min(0)?,
+        };
         let policy_loss = ((&sample.log_prob * alpha)? - &q_pi)?.mean_all()?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
@@ -280,9 +234,6 @@ impl Agent {
 
     /// Polyak averaging: target <- (1 - tau) target + tau critic.
     fn update_targets(&mut self) -> Result<()> {
-        for (target, critic) in self.target_critics.iter().zip(&self.critics) {
-            polyak_update(&target.vars(), &critic.vars(), self.tau)?;
-        }
-        Ok(())
+        polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)
     }
 }
