@@ -1,0 +1,179 @@
+//! Every flag of `droq`: the hyperparameters (RL-X's names and defaults), the environment and the run.
+
+use clap::{Parser, ValueEnum};
+use envs::logging::RunArgs;
+use envs::EnvArgs;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+#[derive(Parser, Clone, Debug, Serialize, Deserialize)]
+#[command(
+    name = "droq",
+    about = "Dropout Q-functions (DroQ, Hiraoka et al. 2022) with RL-X's defaults"
+)]
+pub struct Config {
+    /// What to do: train, test a loaded model, or print the merged configuration.
+    #[arg(long, value_enum, default_value_t = Mode::Train)]
+    pub mode: Mode,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub env: EnvArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub hp: Hyperparameters,
+    /// Seed of everything random: env copy i gets seed + i, the networks' init, exploration and sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_model: bool,
+    /// Write `models/latest` every this many env steps (and at the end), with `--save-model`.
+    #[arg(long, default_value_t = 50_000)]
+    pub save_latest_frequency: u64,
+    /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
+    #[arg(long)]
+    pub load_model: Option<PathBuf>,
+    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
+    /// Adam moments, step counters and random state (and the replay buffer, if it was saved).
+    #[arg(long, conflicts_with = "load_model")]
+    pub resume: Option<PathBuf>,
+    /// Also save the replay buffer with `models/latest`, so `--resume` continues with the same data.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_replay_buffer: bool,
+    /// Deterministic episodes that `--mode test` runs.
+    #[arg(long, default_value_t = 10)]
+    pub nr_test_episodes: u64,
+    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Train,
+    Test,
+    ShowConfig,
+}
+
+/// The algorithm's hyperparameters: what a saved model carries and `--load-model` reapplies.
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Hyperparameters {
+    /// Env steps to train for (all copies together).
+    #[arg(long, default_value_t = 1_000_000_000)]
+    pub total_timesteps: u64,
+    /// Adam step size of policy, critics and temperature.
+    #[arg(long, default_value_t = 3e-4)]
+    pub learning_rate: f64,
+    /// Decay the learning rate linearly to 0 over the run.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub anneal_learning_rate: bool,
+    /// Transitions the replay buffer holds.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub buffer_size: u64,
+    /// Env steps of uniformly random actions before learning starts.
+    #[arg(long, default_value_t = 5000)]
+    pub learning_starts: u64,
+    /// Transitions per gradient step.
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: u64,
+    /// Polyak factor of the target critics: target = (1 - tau) target + tau critic.
+    #[arg(long, default_value_t = 0.005)]
+    pub tau: f64,
+    /// Discount factor.
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// Entropy the temperature is tuned towards: `auto` is -(action dimensions).
+    #[arg(long, default_value = "auto")]
+    pub target_entropy: TargetEntropy,
+    /// Lower clip of the policy's log standard deviation.
+    #[arg(long, default_value_t = -20.0, allow_negative_numbers = true)]
+    pub log_std_min: f64,
+    /// Upper clip of the policy's log standard deviation.
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
+    pub log_std_max: f64,
+    /// Critics in the ensemble.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..))]
+    pub ensemble_size: u64,
+    /// Target critics drawn at random (without replacement) for each target's minimum.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..))]
+    pub in_target_minimization_size: u64,
+    /// Critic updates per vector step, each on a fresh batch (the update-to-data ratio).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    pub q_update_steps: u64,
+    /// Probability that dropout zeroes a critic's hidden unit (in every critic pass, targets included).
+    #[arg(long, default_value_t = 0.01, value_parser = parse_dropout_rate)]
+    pub dropout_rate: f64,
+    /// How the policy loss combines the critics: `mean` (the DroQ and REDQ papers) or `min` (RL-X's).
+    #[arg(long, value_enum, default_value_t = PolicyQ::Mean)]
+    pub policy_q: PolicyQ,
+    /// Units of each of the two hidden layers of policy and critics.
+    #[arg(long, default_value_t = 256)]
+    pub nr_hidden_units: u64,
+    /// Log (console, CSV, TensorBoard) every this many env steps.
+    #[arg(long, default_value_t = 100)]
+    pub logging_frequency: u64,
+    /// Evaluate the deterministic policy every this many env steps (-1: never).
+    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    pub evaluation_frequency: i64,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 10)]
+    pub evaluation_episodes: u64,
+}
+
+fn parse_dropout_rate(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(rate) if (0.0..1.0).contains(&rate) => Ok(rate),
+        _ => Err(format!("expected a probability in [0, 1), got `{text}`")),
+    }
+}
+
+/// The critics' value the policy maximises.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyQ {
+    Mean,
+    Min,
+}
+
+/// `auto` (-|A|, as SAC's authors tune it) or a fixed value.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum TargetEntropy {
+    Auto,
+    Value(f64),
+}
+
+impl std::str::FromStr for TargetEntropy {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "auto" => Ok(TargetEntropy::Auto),
+            number => number
+                .parse()
+                .map(TargetEntropy::Value)
+                .map_err(|_| format!("expected `auto` or a number, got `{number}`")),
+        }
+    }
+}
+
+impl std::fmt::Display for TargetEntropy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TargetEntropy::Auto => f.write_str("auto"),
+            TargetEntropy::Value(v) => write!(f, "{v}"),
+        }
+    }
+}
+
+impl TargetEntropy {
+    pub fn resolve(self, action_dim: usize) -> f64 {
+        match self {
+            TargetEntropy::Auto => -(action_dim as f64),
+            TargetEntropy::Value(v) => v,
+        }
+    }
+}
