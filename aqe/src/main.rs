@@ -5,7 +5,7 @@
 mod aqe;
 mod checkpoint;
 mod config;
-mod ensemble_linear;
+mod ensemble_mlp;
 mod fused_linear;
 mod networks;
 mod optimizer;

@@ -2,7 +2,7 @@
 //! passes. Weights are candle `Var`s; a network is a list of them in a fixed order, which is also the
 //! order the optimiser and the checkpoint use.
 
-use crate::ensemble_linear::EnsembleLinear;
+use crate::ensemble_mlp::EnsembleMlp;
 use crate::fused_linear::FusedLinear;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
@@ -149,20 +149,16 @@ impl Policy {
     }
 }
 
-/// One linear layer for each member of an ensemble, stacked: W (members, in, out), b (members, out).
-pub struct EnsembleLayer {
-    pub weight: Var,
-    pub bias: Var,
-}
-
-/// Units from which an ensemble layer splits its members over two threads (measured: below it, handing
-/// work to a thread costs more than it saves).
+/// Units from which the ensemble splits its members over two threads (measured: below it, handing work to
+/// a thread costs more than it saves).
 const PARALLEL_ENSEMBLE_MIN_UNITS: usize = 128;
 
 /// The critic ensemble: `members` independent MLPs on the concatenation of obs and action, each with
-/// `heads` Q-value outputs, computed together (one op per layer for all members, see `ensemble_linear`).
+/// `heads` Q-value outputs, computed together by one op (see `ensemble_mlp`). All weights live in one
+/// (members, per-member) variable, each row one member's layers.
 pub struct CriticEnsemble {
-    pub layers: Vec<EnsembleLayer>,
+    pub params: Var,
+    sizes: Vec<usize>,
     parallel: bool,
 }
 
@@ -176,88 +172,49 @@ impl CriticEnsemble {
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Result<CriticEnsemble> {
-        let sizes = [obs_dim + action_dim, hidden, hidden, heads];
-        let nets = (0..members)
-            .map(|_| Mlp::new(&sizes, rng, device))
-            .collect::<Result<Vec<_>>>()?;
-        let stack = |pick: &dyn Fn(&Linear) -> &Var, l: usize| -> Result<Var> {
-            let parts: Vec<&Tensor> = nets
+        let sizes = vec![obs_dim + action_dim, hidden, hidden, heads];
+        let mut rows = Vec::with_capacity(members);
+        for _ in 0..members {
+            let net = Mlp::new(&sizes, rng, device)?;
+            let parts = net
+                .layers
                 .iter()
-                .map(|n| pick(&n.layers[l]).as_tensor())
-                .collect();
-            Ok(Var::from_tensor(&Tensor::stack(&parts, 0)?)?)
-        };
-        let layers = (0..sizes.len() - 1)
-            .map(|l| {
-                Ok(EnsembleLayer {
-                    weight: stack(&|layer| &layer.weight, l)?,
-                    bias: stack(&|layer| &layer.bias, l)?,
-                })
-            })
-            .collect::<Result<_>>()?;
+                .flat_map(|l| [l.weight.flatten_all(), l.bias.flatten_all()])
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            rows.push(Tensor::cat(&parts, 0)?);
+        }
         Ok(CriticEnsemble {
-            layers,
+            params: Var::from_tensor(&Tensor::stack(&rows, 0)?)?,
+            sizes,
             parallel: hidden >= PARALLEL_ENSEMBLE_MIN_UNITS,
         })
     }
 
-    fn run(&self, layers: &[(Tensor, Tensor)], obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        let mut h = Tensor::cat(&[obs, action], D::Minus1)?;
-        for (i, (weight, bias)) in layers.iter().enumerate() {
-            let op = EnsembleLinear {
-                relu: i + 1 < layers.len(),
-                parallel: self.parallel,
-            };
-            h = h.apply_op3(weight, bias, op)?;
-        }
-        Ok(h)
-    }
-
-    fn weights(&self, frozen: bool) -> Vec<(Tensor, Tensor)> {
-        self.layers
-            .iter()
-            .map(|l| {
-                let (w, b) = (l.weight.as_tensor(), l.bias.as_tensor());
-                if frozen {
-                    (w.detach(), b.detach())
-                } else {
-                    (w.clone(), b.clone())
-                }
-            })
-            .collect()
+    fn run(&self, params: &Tensor, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let input = Tensor::cat(&[obs, action], D::Minus1)?;
+        let op = EnsembleMlp::new(&self.sizes, self.parallel);
+        Ok(input.apply_op2(params, op)?)
     }
 
     /// Every member's Q values, (members, batch, heads).
     pub fn forward(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        self.run(&self.weights(false), obs, action)
+        self.run(self.params.as_tensor(), obs, action)
     }
 
     /// Q values whose gradient reaches the action but not the critics' weights (for the policy loss).
     pub fn forward_frozen(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        self.run(&self.weights(true), obs, action)
+        self.run(&self.params.as_tensor().detach(), obs, action)
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        self.layers
-            .iter()
-            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
-            .collect()
+        vec![self.params.clone()]
     }
 
     /// A copy whose weights are separate variables (the target critics).
     pub fn duplicate(&self) -> Result<CriticEnsemble> {
-        let layers = self
-            .layers
-            .iter()
-            .map(|l| {
-                Ok(EnsembleLayer {
-                    weight: Var::from_tensor(&l.weight.as_tensor().copy()?)?,
-                    bias: Var::from_tensor(&l.bias.as_tensor().copy()?)?,
-                })
-            })
-            .collect::<Result<_>>()?;
         Ok(CriticEnsemble {
-            layers,
+            params: Var::from_tensor(&self.params.as_tensor().copy()?)?,
+            sizes: self.sizes.clone(),
             parallel: self.parallel,
         })
     }

@@ -4,7 +4,7 @@
 
 mod checkpoint;
 mod config;
-mod ensemble_linear;
+mod ensemble_mlp;
 mod fused_linear;
 mod networks;
 mod optimizer;
