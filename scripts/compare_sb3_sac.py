@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
-"""One SB3 SAC training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
+"""One SB3 SAC (or sb3-contrib TQC) training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
 
 Writes a CSV with a row every LOG_EVERY env steps: `step` and `rollout/episode_return`, the mean return of the
 training episodes that ended since the previous row (empty when none did), the same statistic rlx-rs logs.
-Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV
+TQC (ALGO tqc) uses RL-X's defaults: 2 critics x 25 quantiles, 2 dropped per net.
+Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc]
 """
 
 import csv
@@ -34,11 +35,18 @@ class IntervalReturns(BaseCallback):
 def main():
     env_id, seed, total, hidden, log_every, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), \
         int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+    algo = sys.argv[7] if len(sys.argv) > 7 else "sac"
     torch.set_num_threads(1)
-    model = SAC("MlpPolicy", gym.make(env_id), learning_rate=3e-4, buffer_size=1_000_000, learning_starts=5000,
-                batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto",
-                target_entropy="auto", policy_kwargs=dict(net_arch=[hidden, hidden]), device="cpu", seed=seed,
-                verbose=0)
+    kwargs = dict(learning_rate=3e-4, buffer_size=1_000_000, learning_starts=5000, batch_size=256, tau=0.005,
+                  gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto", target_entropy="auto",
+                  device="cpu", seed=seed, verbose=0)
+    if algo == "tqc":
+        from sb3_contrib import TQC
+
+        model = TQC("MlpPolicy", gym.make(env_id), top_quantiles_to_drop_per_net=2,
+                    policy_kwargs=dict(net_arch=[hidden, hidden], n_quantiles=25, n_critics=2), **kwargs)
+    else:
+        model = SAC("MlpPolicy", gym.make(env_id), policy_kwargs=dict(net_arch=[hidden, hidden]), **kwargs)
     with open(out, "w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["step", "rollout/episode_return"])

@@ -6,6 +6,8 @@ episodes that ended in each log interval). The final return of a run is the mean
 its steps; the table gives the mean over seeds and the seeds' range, and whether rlx-rs's mean lies within
 SB3's range (or above or below it); also each implementation's mean over the whole run (all rows, all seeds: the area under the
 curve, which is less noisy than the final rows). Usage: plot_comparison.py DIR OUT_PNG TITLE ENV [ENV ...]
+[--impls=PREFIX:LABEL,...]: other implementations than sb3 and rlx, the first the reference the others' means
+are placed against (DIR/PREFIX-ENV-SEED.csv).
 """
 
 import csv
@@ -38,14 +40,20 @@ def final_return(steps, returns):
 
 
 def main():
-    folder, out_png, title, envs = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+    folder, out_png, title = sys.argv[1], sys.argv[2], sys.argv[3]
+    envs = [a for a in sys.argv[4:] if not a.startswith("--impls=")]
+    impls = [("sb3", "SB3"), ("rlx", "rlx-rs")]
+    for arg in sys.argv[4:]:
+        if arg.startswith("--impls="):
+            impls = [tuple(item.split(":", 1)) for item in arg[len("--impls="):].split(",")]
+    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:gray"]
     figure, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
-    print("| env | implementation | seeds | final return, mean | final return, seed range | within SB3's range "
-          "| whole-run mean |")
+    print(f"| env | implementation | seeds | final return, mean | final return, seed range | within {impls[0][1]}'s "
+          "range | whole-run mean |")
     print("|---|---|---|---|---|---|---|")
     for axis, env in zip(axes[0], envs):
         sb3_range = None
-        for impl, label, colour in (("sb3", "SB3", "tab:blue"), ("rlx", "rlx-rs", "tab:orange")):
+        for index, ((impl, label), colour) in enumerate(zip(impls, colours)):
             paths = sorted(glob.glob(os.path.join(folder, f"{impl}-{env}-*.csv")))
             curves = [read_curve(p) for p in paths]
             if not curves:
@@ -59,7 +67,7 @@ def main():
             finals = [final_return(s, r) for s, r in curves]
             finals_mean = sum(finals) / len(finals)
             within = ""
-            if impl == "sb3":
+            if index == 0:
                 sb3_range = (min(finals), max(finals))
             elif sb3_range is not None:
                 low, high = sb3_range

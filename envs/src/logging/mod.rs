@@ -263,7 +263,8 @@ impl Logger {
             .collect();
         metrics.insert("steps/nr_env_steps".into(), global_step as f64);
         metrics.insert("steps/nr_episodes".into(), self.nr_episodes as f64);
-        metrics.insert("time/sps".into(), sps.round());
+        // One decimal: the high-update-ratio algorithms run at a few steps per second.
+        metrics.insert("time/sps".into(), (sps * 10.0).round() / 10.0);
 
         if self.track_console {
             println!("{}", box_table(&metrics));

@@ -1,0 +1,134 @@
+//! Every flag of `espo`: the hyperparameters (RL-X's names and defaults), the environment and the run.
+
+use clap::{Parser, ValueEnum};
+use envs::logging::RunArgs;
+use envs::EnvArgs;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+#[derive(Parser, Clone, Debug, Serialize, Deserialize)]
+#[command(
+    name = "espo",
+    about = "Early Stopping Policy Optimization (Sun et al. 2022) with RL-X's defaults"
+)]
+pub struct Config {
+    /// What to do: train, test a loaded model, or print the merged configuration.
+    #[arg(long, value_enum, default_value_t = Mode::Train)]
+    pub mode: Mode,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub env: EnvArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub hp: Hyperparameters,
+    /// Seed of everything random: env copy i gets seed + i, the networks' init, action sampling and the
+    /// minibatch shuffles.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_model: bool,
+    /// Write `models/latest` after the first iteration that ends at or past every multiple of this many env
+    /// steps (and at the end), with `--save-model`.
+    #[arg(long, default_value_t = 500_000)]
+    pub save_latest_frequency: u64,
+    /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
+    #[arg(long)]
+    pub load_model: Option<PathBuf>,
+    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
+    /// Adam moments, normalisation statistics, step counters and random state.
+    #[arg(long, conflicts_with = "load_model")]
+    pub resume: Option<PathBuf>,
+    /// Deterministic episodes that `--mode test` runs.
+    #[arg(long, default_value_t = 10)]
+    pub nr_test_episodes: u64,
+    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Train,
+    Test,
+    ShowConfig,
+}
+
+/// How the stopping rule summarises a minibatch's |ratio - 1|.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeltaCalcOperator {
+    Mean,
+    Median,
+}
+
+/// The algorithm's hyperparameters: what a saved model carries and `--load-model` reapplies.
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Hyperparameters {
+    /// Env steps to train for (all copies together); training stops after the iteration that reaches it.
+    #[arg(long, default_value_t = 1_000_000_000)]
+    pub total_timesteps: u64,
+    /// Adam step size of policy and critic.
+    #[arg(long, default_value_t = 3e-4)]
+    pub learning_rate: f64,
+    /// Decay the learning rate linearly to 0 over the run (set once per iteration).
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub anneal_learning_rate: bool,
+    /// Steps per env copy in each rollout (an iteration collects nr_steps x nr_envs transitions).
+    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u64).range(1..))]
+    pub nr_steps: u64,
+    /// Most gradient steps per iteration (ESPO's "epochs": one minibatch each); fewer when the policy
+    /// moves far enough first (see max_ratio_delta).
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_epochs: u64,
+    /// Transitions per gradient step, drawn afresh without replacement from the rollout for each step;
+    /// at most nr_steps x nr_envs.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub minibatch_size: u64,
+    /// Discount factor.
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// GAE's lambda: 0 is the one-step TD error, 1 the Monte Carlo return.
+    #[arg(long, default_value_t = 0.95)]
+    pub gae_lambda: f64,
+    /// The iteration stops once the minibatch's mean (or median) |ratio - 1| exceeds this, the step that
+    /// crossed it included.
+    #[arg(long, default_value_t = 0.25)]
+    pub max_ratio_delta: f64,
+    /// How |ratio - 1| over a minibatch is summarised for the stopping rule: `mean` or `median`.
+    #[arg(long, value_enum, default_value_t = DeltaCalcOperator::Mean)]
+    pub delta_calc_operator: DeltaCalcOperator,
+    /// Weight of the entropy bonus in the policy loss.
+    #[arg(long, default_value_t = 0.0)]
+    pub entropy_coef: f64,
+    /// Weight of the critic's loss, 0.5 (V - R)^2.
+    #[arg(long, default_value_t = 0.5)]
+    pub critic_coef: f64,
+    /// Each network's gradient is rescaled to at most this global L2 norm.
+    #[arg(long, default_value_t = 0.5)]
+    pub max_grad_norm: f64,
+    /// Initial standard deviation of the Gaussian policy (continuous actions).
+    #[arg(long, default_value_t = 1.0)]
+    pub std_dev: f64,
+    /// Units of each of the two hidden layers of policy and critic.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
+    pub nr_hidden_units: u64,
+    /// Feed the networks observations normalised by running mean and variance (clipped to +-10).
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub normalize_observations: bool,
+    /// Train on rewards divided by the running standard deviation of the discounted return (clipped to +-10).
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub normalize_rewards: bool,
+    /// Evaluate the deterministic policy every this many env steps (-1: never), after the iteration that
+    /// reaches each multiple.
+    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    pub evaluation_frequency: i64,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 10)]
+    pub evaluation_episodes: u64,
+}
