@@ -1,0 +1,180 @@
+//! Every flag of `mpo`: the hyperparameters (RL-X's names and defaults), the environment and the run.
+
+use clap::{Parser, ValueEnum};
+use envs::logging::RunArgs;
+use envs::EnvArgs;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+#[derive(Parser, Clone, Debug, Serialize, Deserialize)]
+#[command(
+    name = "mpo",
+    about = "Maximum a Posteriori Policy Optimisation (Abdolmaleki et al. 2018) with RL-X's (Acme's) defaults"
+)]
+pub struct Config {
+    /// What to do: train, test a loaded model, or print the merged configuration.
+    #[arg(long, value_enum, default_value_t = Mode::Train)]
+    pub mode: Mode,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub env: EnvArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub hp: Hyperparameters,
+    /// Seed of everything random: env copy i gets seed + i, the networks' init, exploration and sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_model: bool,
+    /// Write `models/latest` every this many env steps (and at the end), with `--save-model`.
+    #[arg(long, default_value_t = 50_000)]
+    pub save_latest_frequency: u64,
+    /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
+    #[arg(long)]
+    pub load_model: Option<PathBuf>,
+    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
+    /// Adam moments, step counters and random state (and the replay buffer, if it was saved).
+    #[arg(long, conflicts_with = "load_model")]
+    pub resume: Option<PathBuf>,
+    /// Also save the replay buffer with `models/latest`, so `--resume` continues with the same data.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_replay_buffer: bool,
+    /// Deterministic episodes that `--mode test` runs.
+    #[arg(long, default_value_t = 10)]
+    pub nr_test_episodes: u64,
+    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Train,
+    Test,
+    ShowConfig,
+}
+
+/// The algorithm's hyperparameters: what a saved model carries and `--load-model` reapplies.
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Hyperparameters {
+    /// Env steps to train for (all copies together).
+    #[arg(long, default_value_t = 1_000_000_000)]
+    pub total_timesteps: u64,
+    /// Adam step size of the policy and the critic.
+    #[arg(long, default_value_t = 3e-4)]
+    pub agent_learning_rate: f64,
+    /// Adam step size of the dual variables (temperatures and KL multipliers).
+    #[arg(long, default_value_t = 1e-2)]
+    pub dual_learning_rate: f64,
+    /// Decay the agent's learning rate linearly to 0 over the run.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub anneal_agent_learning_rate: bool,
+    /// Decay the dual learning rate linearly to 0 over the run.
+    #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub anneal_dual_learning_rate: bool,
+    /// n-step transitions the replay buffer holds.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub buffer_size: u64,
+    /// Env steps of uniformly random actions before learning starts.
+    #[arg(long, default_value_t = 5000)]
+    pub learning_starts: u64,
+    /// Transitions per update.
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: u64,
+    /// The acting policy takes the target policy's weights every this many vector steps.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub actor_update_period: u64,
+    /// The target networks take the online networks' weights every this many updates.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+    pub target_network_update_period: u64,
+    /// Discount factor.
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// Rewards summed into one transition before bootstrapping (n-step returns).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..))]
+    pub n_steps: u64,
+    /// One update every this many vector steps.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..))]
+    pub optimize_every_n_steps: u64,
+    /// Actions sampled from the target policy per state, for the critic's target and the E-step.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    pub action_sampling_number: u64,
+    /// Each optimiser rescales its gradient to at most this global L2 norm.
+    #[arg(long, default_value_t = 40.0)]
+    pub max_grad_norm: f64,
+    /// KL bound of the E-step's non-parametric policy (sets the temperature eta).
+    #[arg(long, default_value_t = 0.1)]
+    pub epsilon_non_parametric: f64,
+    /// KL bound of the M-step on the policy's mean.
+    #[arg(long, default_value_t = 0.01)]
+    pub epsilon_parametric_mu: f64,
+    /// KL bound of the M-step on the policy's standard deviation.
+    #[arg(long, default_value_t = 1e-6)]
+    pub epsilon_parametric_sigma: f64,
+    /// KL bound of the out-of-bound action penalty's own E-step.
+    #[arg(long, default_value_t = 0.001)]
+    pub epsilon_penalty: f64,
+    /// Initial pre-softplus value of the temperature eta.
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    pub init_log_eta: f64,
+    /// Initial pre-softplus value of the mean's KL multiplier.
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    pub init_log_alpha_mean: f64,
+    /// Initial pre-softplus value of the standard deviation's KL multiplier.
+    #[arg(long, default_value_t = 1000.0, allow_negative_numbers = true)]
+    pub init_log_alpha_stddev: f64,
+    /// Initial pre-softplus value of the penalty's temperature.
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    pub init_log_penalty_temperature: f64,
+    /// The policy's standard deviation at initialisation (for a zero pre-activation).
+    #[arg(long, default_value_t = 0.5)]
+    pub policy_init_scale: f64,
+    /// Floor of the policy's standard deviation.
+    #[arg(long, default_value_t = 1e-6)]
+    pub policy_min_scale: f64,
+    /// Clip sampled actions to [-1, 1] before they reach the env (and the critic).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub action_clipping: bool,
+    /// Map the policy's [-1, 1] to the env's action bounds.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub action_rescaling: bool,
+    /// Lowest return of the critic's categorical support.
+    #[arg(long, default_value_t = -1600.0, allow_negative_numbers = true)]
+    pub v_min: f64,
+    /// Highest return of the critic's categorical support.
+    #[arg(long, default_value_t = 1600.0, allow_negative_numbers = true)]
+    pub v_max: f64,
+    /// Atoms of the critic's categorical support (evenly spaced on [v_min, v_max]).
+    #[arg(long, default_value_t = 51, value_parser = clap::value_parser!(u64).range(2..))]
+    pub nr_atoms: u64,
+    /// Units of each of the three hidden layers of policy and critic.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
+    pub nr_hidden_units: u64,
+    /// Added to the dual variables after the softplus, keeping them positive.
+    #[arg(long, default_value_t = 1e-8)]
+    pub float_epsilon: f64,
+    /// Floor of the temperatures' pre-softplus values.
+    #[arg(long, default_value_t = -18.0, allow_negative_numbers = true)]
+    pub min_log_temperature: f64,
+    /// Floor of the KL multipliers' pre-softplus values.
+    #[arg(long, default_value_t = -18.0, allow_negative_numbers = true)]
+    pub min_log_alpha: f64,
+    /// Feed the networks observations normalised by running mean and variance.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub enable_observation_normalization: bool,
+    /// Log (console, CSV, TensorBoard) every this many env steps.
+    #[arg(long, default_value_t = 3000)]
+    pub logging_frequency: u64,
+    /// Evaluate the deterministic policy every this many env steps (-1: never).
+    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    pub evaluation_frequency: i64,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 10)]
+    pub evaluation_episodes: u64,
+}
