@@ -45,6 +45,12 @@ fn run() -> Result<()> {
         let saved = checkpoint::read_info(dir)?;
         config.hp =
             checkpoint::merge_hyperparameters(&saved.hyperparameters, &config.hp, &matches)?;
+        // Without --env, a model is tested on the env it was trained on.
+        if config.mode == Mode::Test
+            && matches.value_source("env") != Some(ValueSource::CommandLine)
+        {
+            config.env.env = saved.env_id;
+        }
     }
     if let Some(run_dir) = config.resume.clone() {
         config = resumed_config(&run_dir, &config, &matches)?;

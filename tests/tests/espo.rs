@@ -147,11 +147,10 @@ fn trains_resumes_and_tests() {
     assert_eq!(steps, [512, 1024, 1536, 2048]);
 
     let latest = run_dir.join("models/latest");
+    // No --env: the model is tested on CartPole, where it was trained.
     let output = espo(&[
         "--mode",
         "test",
-        "--env",
-        "cartpole",
         "--load-model",
         latest.to_str().unwrap(),
         "--nr-test-episodes",

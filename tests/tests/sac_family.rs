@@ -1,6 +1,6 @@
 //! The four SAC-family crates (tqc, redq, droq, aqe) on MuJoCo Hopper, as a user drives them: `--env hopper`
 //! trains and saves, `--resume` continues the run from `models/latest` with its counters, and `--mode test`
-//! runs the saved policy. Tiny networks and short runs: this checks the plumbing, the Pendulum tests check
+//! runs the saved policy on the env it was trained on. Tiny networks and short runs: this checks the plumbing, the Pendulum tests check
 //! the learning.
 
 use rlx_tests::{binary, progress, test_mode_returns};
@@ -71,14 +71,13 @@ fn trains_resumes_and_tests_on_hopper(crate_name: &str, update_counter: &str) {
     assert_eq!(last(&columns, "global_step"), 1200);
     assert_eq!(last(&columns, update_counter), 200);
 
+    // No --env: the model is tested on Hopper, where it was trained.
     let latest = run_dir.join("models/latest");
     let output = run(
         crate_name,
         &[
             "--mode",
             "test",
-            "--env",
-            "hopper",
             "--load-model",
             latest.to_str().unwrap(),
             "--nr-test-episodes",
