@@ -1,4 +1,4 @@
-//! tanh, ELU and exp as candle custom ops with vectorisable approximations.
+//! ELU and exp as candle custom ops, and tanh for `layer_norm_tanh`, with vectorisable approximations.
 //!
 //! candle's `tanh`, `elu` and `exp` call the C library's scalar `tanhf`, `expm1f` and `expf` per element.
 //! MPO's E-step and critic target run the critic on 20 sampled actions per state, so these were 46% of a
@@ -99,6 +99,11 @@ macro_rules! vectorised_map {
     };
 }
 vectorised_map!(tanh_all, tanh_all_avx512, tanh_approx);
+
+/// tanh of every value (for ops that end in a tanh).
+pub fn tanh_slice(input: &[f32]) -> Vec<f32> {
+    tanh_all(input)
+}
 vectorised_map!(exp_all, exp_all_avx512, exp_approx);
 vectorised_map!(elu_all, elu_all_avx512, elu_approx);
 
@@ -114,23 +119,6 @@ fn map_storage(
             layout.shape().clone(),
         )),
         _ => candle_core::bail!("{name}: needs a contiguous f32 tensor"),
-    }
-}
-
-pub struct Tanh;
-
-impl CustomOp1 for Tanh {
-    fn name(&self) -> &'static str {
-        "tanh-approx"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        map_storage(self.name(), s, l, tanh_all)
-    }
-
-    /// d tanh(x) / dx = 1 - tanh(x)^2, from the forward's result.
-    fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(dy.mul(&y.sqr()?.affine(-1.0, 1.0)?)?))
     }
 }
 
@@ -190,14 +178,13 @@ mod tests {
         assert!((elu_approx(-1.0) - (-1.0f32).exp_m1()).abs() < 1e-7 && elu_approx(2.5) == 2.5);
     }
 
-    /// The three ops and their gradients agree with candle's own.
+    /// The ops and their gradients agree with candle's own.
     #[test]
     fn ops_and_gradients_match_candles() {
         let values = [-3.0f32, -0.7, -0.01, 0.0, 0.4, 2.0];
         let x = Var::from_tensor(&Tensor::new(&values, &Device::Cpu).unwrap()).unwrap();
         let t = x.as_tensor();
-        let cases: [(Tensor, Tensor); 3] = [
-            (t.apply_op1(Tanh).unwrap(), t.tanh().unwrap()),
+        let cases: [(Tensor, Tensor); 2] = [
             (t.apply_op1(Exp).unwrap(), t.exp().unwrap()),
             (t.apply_op1(Elu).unwrap(), t.elu(1.0).unwrap()),
         ];

@@ -6,6 +6,7 @@ mod activations;
 mod checkpoint;
 mod config;
 mod fused_linear;
+mod layer_norm_tanh;
 mod mpo;
 mod networks;
 mod normalization;

@@ -238,11 +238,12 @@ impl Agent {
     /// The target critic's expected return E[Z(s, a)] for (samples, states, A) actions at each state:
     /// (samples, states), without gradients.
     fn target_q(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
-        let probabilities = self.target_probabilities(obs, actions)?;
-        Ok(probabilities
-            .broadcast_mul(&self.support_tensor)?
-            .sum(D::Minus1)?
-            .detach())
+        let (samples, states, atoms) = (actions.dim(0)?, actions.dim(1)?, self.support.len());
+        let probabilities = self
+            .target_probabilities(obs, actions)?
+            .reshape((samples * states, atoms))?;
+        let expected = probabilities.matmul(&self.support_tensor.reshape((atoms, 1))?)?;
+        Ok(expected.reshape((samples, states))?.detach())
     }
 
     /// The target critic's atom probabilities for (samples, states, A) actions: (samples, states, atoms).

@@ -2,8 +2,9 @@
 //! passes. Weights are candle `Var`s; a network is a list of them in a fixed order, which is also the
 //! order the optimiser and the checkpoint use.
 
-use crate::activations::{Elu, Exp, Tanh};
+use crate::activations::{Elu, Exp};
 use crate::fused_linear::FusedLinear;
+use crate::layer_norm_tanh::LayerNormTanh;
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::Rng;
@@ -63,7 +64,7 @@ impl Linear {
     }
 }
 
-/// LayerNorm over the last dimension with a learned scale (init 1) and shift (init 0); Haiku's epsilon.
+/// LayerNorm's learned scale (init 1) and shift (init 0); applied with the tanh after it by `layer_norm_tanh`.
 pub struct LayerNorm {
     pub scale: Var,
     pub shift: Var,
@@ -75,16 +76,6 @@ impl LayerNorm {
             scale: Var::ones(units, DType::F32, device)?,
             shift: Var::zeros(units, DType::F32, device)?,
         })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normalised = centred.broadcast_div(&(variance + 1e-5)?.sqrt()?)?;
-        Ok(normalised
-            .broadcast_mul(self.scale.as_tensor())?
-            .broadcast_add(self.shift.as_tensor())?)
     }
 }
 
@@ -108,10 +99,11 @@ impl Torso {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self
-            .norm
-            .forward(&self.input.forward(x)?)?
-            .apply_op1(Tanh)?;
+        let mut h = self.input.forward(x)?.apply_op3(
+            self.norm.scale.as_tensor(),
+            self.norm.shift.as_tensor(),
+            LayerNormTanh,
+        )?;
         for layer in &self.hidden {
             h = layer.forward(&h)?.apply_op1(Elu)?;
         }
