@@ -1,21 +1,17 @@
-//! One linear layer for every member of a critic ensemble, `y[e] = x[e] W[e] + b[e]` (optionally followed by
-//! a ReLU), as a single candle custom op (forward and backward written against gemm).
+//! One linear layer for every member of a critic ensemble, `y[e] = x[e] W[e] + b[e]`, as a single candle
+//! custom op (forward and backward written against gemm).
 //!
 //! Ten critics as ten separate networks cost ten times candle's per-op overhead (graph nodes, gradient
 //! bookkeeping, temporaries) for matrices that take microseconds each; here the whole ensemble is one node
 //! per layer. `x` is either shared by all members, (batch, in), as the critics' input (s, a) is, or one
 //! per member, (members, batch, in), as the hidden activations are. W is (members, in, out), b
 //! (members, out), y (members, batch, out). The backward computes only the gradients some tensor tracks.
-//! The ReLU lives in the op because candle's own costs five passes over the activations in the backward
-//! (a comparison, a cast, a product, a zero-filled gradient and an add); here it is one mask of `dy`.
 //! Wide layers split the members over two threads.
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor};
 use gemm::Parallelism;
 
 pub struct EnsembleLinear {
-    /// Apply max(0, .) to the output.
-    pub relu: bool,
     /// Run half of the members on a second thread.
     pub parallel: bool,
 }
@@ -176,11 +172,6 @@ impl CustomOp3 for EnsembleLinear {
                 w_e,
                 (outputs as isize, 1),
             );
-            if self.relu {
-                for v in y_e.iter_mut() {
-                    *v = v.max(0.0);
-                }
-            }
         });
         Ok((CpuStorage::F32(y), Shape::from((members, batch, outputs))))
     }
@@ -190,27 +181,12 @@ impl CustomOp3 for EnsembleLinear {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        y: &Tensor,
+        _y: &Tensor,
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (members, batch, inputs, outputs, shared) = dimensions(x.dims(), w.dims(), b.dims())?;
         let member_dy = |e: usize| e * batch * outputs..(e + 1) * batch * outputs;
-        // Through the ReLU first: the gradient passes where the output is positive.
-        let dy = if self.relu {
-            let masked = with_data(y, |y_data| {
-                with_data(dy, |dy_data| {
-                    Ok(y_data
-                        .iter()
-                        .zip(dy_data)
-                        .map(|(&y, &g)| if y > 0.0 { g } else { 0.0 })
-                        .collect::<Vec<f32>>())
-                })
-            })?;
-            Tensor::from_vec(masked, dy.shape(), dy.device())?
-        } else {
-            dy.clone()
-        };
-        with_data(&dy, |dy_data| {
+        with_data(dy, |dy_data| {
             let dx = if x.track_op() {
                 // dx[e] (batch x inputs) = dy[e] (batch x outputs) W[e]^T (outputs x inputs); a shared x
                 // gets the sum over the members.
@@ -307,8 +283,8 @@ mod tests {
         a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-4)
     }
 
-    /// Forward and every gradient agree with candle's own batched matmul + broadcast add (+ ReLU), for a
-    /// shared and a per-member input, on one thread and on two.
+    /// Forward and every gradient agree with candle's own batched matmul + broadcast add, for a shared and
+    /// a per-member input, on one thread and on two.
     #[test]
     fn matches_candles_own_ops() {
         let device = Device::Cpu;
@@ -330,9 +306,9 @@ mod tests {
         .unwrap();
         let shared = var(batch * inputs, 0.1, &[batch, inputs]);
         let per_member = var(members * batch * inputs, 0.1, &[members, batch, inputs]);
-        for (relu, parallel) in [(false, false), (false, true), (true, false), (true, true)] {
+        for parallel in [false, true] {
             for x in [&shared, &per_member] {
-                let op = EnsembleLinear { relu, parallel };
+                let op = EnsembleLinear { parallel };
                 let ours = x
                     .as_tensor()
                     .apply_op3(w.as_tensor(), b.as_tensor(), op)
@@ -353,22 +329,14 @@ mod tests {
                     .unwrap()
                     .broadcast_add(&b.as_tensor().unsqueeze(1).unwrap())
                     .unwrap();
-                let reference = if relu {
-                    reference.relu().unwrap()
-                } else {
-                    reference
-                };
-                assert!(
-                    close(&ours, &reference),
-                    "forward, relu {relu}, parallel {parallel}"
-                );
+                assert!(close(&ours, &reference), "forward, parallel {parallel}");
                 let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
                 let ours_grads = loss(ours).backward().unwrap();
                 let reference_grads = loss(reference).backward().unwrap();
                 for v in [x, &w, &b] {
                     assert!(
                         close(ours_grads.get(v).unwrap(), reference_grads.get(v).unwrap()),
-                        "gradient of {:?}, relu {relu}, parallel {parallel}",
+                        "gradient of {:?}, parallel {parallel}",
                         v.dims()
                     );
                 }
@@ -380,10 +348,7 @@ mod tests {
             .apply_op3(
                 &w.as_tensor().detach(),
                 &b.as_tensor().detach(),
-                EnsembleLinear {
-                    relu: false,
-                    parallel: false,
-                },
+                EnsembleLinear { parallel: false },
             )
             .unwrap();
         let grads = frozen
@@ -403,14 +368,7 @@ mod tests {
         let w = Tensor::zeros((3, 5, 6), candle_core::DType::F32, &device).unwrap();
         let b = Tensor::zeros((3, 6), candle_core::DType::F32, &device).unwrap();
         let error = x
-            .apply_op3(
-                &w,
-                &b,
-                EnsembleLinear {
-                    relu: false,
-                    parallel: false,
-                },
-            )
+            .apply_op3(&w, &b, EnsembleLinear { parallel: false })
             .unwrap_err();
         assert!(error.to_string().contains("do not fit"), "{error}");
     }

@@ -238,7 +238,6 @@ impl CriticEnsemble {
         let mut h = Tensor::cat(&[obs, action], D::Minus1)?;
         for (i, (weight, bias)) in layers.iter().enumerate() {
             let linear = EnsembleLinear {
-                relu: false,
                 parallel: self.parallel,
             };
             h = h.apply_op3(weight, bias, linear)?;
