@@ -1,5 +1,5 @@
 //! Saving and loading models: a folder with `weights.safetensors` (every network's variables, named
-//! `policy.3`, `critic0.1`, `target1.5`, `log_alpha`, in the order the networks list them) and `config.json`
+//! `policy.3`, `critics.0`, `targets.0`, `log_alpha`, in the order the networks list them) and `config.json`
 //! (the hyperparameters and the env the model was trained on).
 
 use crate::config::Hyperparameters;
@@ -36,12 +36,8 @@ fn named_vars(agent: &Agent) -> Vec<(String, Var)> {
         );
     };
     add("policy", agent.policy.vars());
-    for (i, critic) in agent.critics.iter().enumerate() {
-        add(&format!("critic{i}"), critic.vars());
-    }
-    for (i, target) in agent.target_critics.iter().enumerate() {
-        add(&format!("target{i}"), target.vars());
-    }
+    add("critics", agent.critics.vars());
+    add("targets", agent.target_critics.vars());
     named.push(("log_alpha".into(), agent.log_alpha.clone()));
     named
 }

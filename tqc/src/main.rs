@@ -4,6 +4,7 @@
 
 mod checkpoint;
 mod config;
+mod ensemble_mlp;
 mod fused_linear;
 mod networks;
 mod optimizer;

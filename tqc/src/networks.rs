@@ -2,6 +2,7 @@
 //! passes. Weights are candle `Var`s; a network is a list of them in a fixed order, which is also the
 //! order the optimiser and the checkpoint use.
 
+use crate::ensemble_mlp::EnsembleMlp;
 use crate::fused_linear::FusedLinear;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
@@ -166,56 +167,77 @@ impl Policy {
 }
 
 /// Z(obs, action): an MLP on their concatenation whose outputs are `atoms` quantiles of the return's
-/// distribution (at the fractions (k + 0.5) / atoms), not one Q value.
-pub struct Critic {
-    pub net: Mlp,
+/// Units from which the ensemble splits its members over two threads (measured: below it, handing work to
+/// a thread costs more than it saves).
+const PARALLEL_ENSEMBLE_MIN_UNITS: usize = 128;
+
+/// The critic ensemble: `members` independent MLPs on the concatenation of obs and action, each with
+/// `atoms` quantile outputs, computed together by one op (see `ensemble_mlp`). All weights live in one
+/// (members, per-member) variable, each row one member's layers.
+pub struct CriticEnsemble {
+    pub params: Var,
+    sizes: Vec<usize>,
+    parallel: bool,
 }
 
-impl Critic {
+impl CriticEnsemble {
+    /// Each member initialised as its own PyTorch-default MLP, member after member.
     pub fn new(
+        (members, atoms): (usize, usize),
         obs_dim: usize,
         action_dim: usize,
         hidden: usize,
-        atoms: usize,
         rng: &mut ChaCha8Rng,
         device: &Device,
-    ) -> Result<Critic> {
-        Ok(Critic {
-            net: Mlp::new(&[obs_dim + action_dim, hidden, hidden, atoms], rng, device)?,
+    ) -> Result<CriticEnsemble> {
+        let sizes = vec![obs_dim + action_dim, hidden, hidden, atoms];
+        let mut rows = Vec::with_capacity(members);
+        for _ in 0..members {
+            let net = Mlp::new(&sizes, rng, device)?;
+            let parts = net
+                .layers
+                .iter()
+                .flat_map(|l| [l.weight.flatten_all(), l.bias.flatten_all()])
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            rows.push(Tensor::cat(&parts, 0)?);
+        }
+        Ok(CriticEnsemble {
+            params: Var::from_tensor(&Tensor::stack(&rows, 0)?)?,
+            sizes,
+            parallel: hidden >= PARALLEL_ENSEMBLE_MIN_UNITS,
         })
     }
 
-    /// Quantiles, (batch, atoms).
-    pub fn forward(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        let input = Tensor::cat(&[obs, action], D::Minus1)?;
-        self.net.forward(&input)
+    pub fn members(&self) -> usize {
+        self.params.dim(0).expect("a (members, per-member) variable")
     }
 
-    /// Quantiles whose gradient reaches the action but not the critic's weights (for the policy loss).
-    pub fn forward_frozen(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+    fn run(&self, params: &Tensor, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
         let input = Tensor::cat(&[obs, action], D::Minus1)?;
-        self.net.run(&input, true)
+        let op = EnsembleMlp::new(&self.sizes, self.parallel);
+        Ok(input.apply_op2(params, op)?)
+    }
+
+    /// Every member's quantiles, (members, batch, atoms).
+    pub fn forward(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        self.run(self.params.as_tensor(), obs, action)
+    }
+
+    /// Quantiles whose gradient reaches the action but not the critics' weights (for the policy loss).
+    pub fn forward_frozen(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        self.run(&self.params.as_tensor().detach(), obs, action)
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        self.net.vars()
+        vec![self.params.clone()]
     }
 
-    /// A copy whose weights are separate variables (the target critic).
-    pub fn duplicate(&self) -> Result<Critic> {
-        let layers = self
-            .net
-            .layers
-            .iter()
-            .map(|l| {
-                Ok(Linear {
-                    weight: Var::from_tensor(&l.weight.as_tensor().copy()?)?,
-                    bias: Var::from_tensor(&l.bias.as_tensor().copy()?)?,
-                })
-            })
-            .collect::<Result<_>>()?;
-        Ok(Critic {
-            net: Mlp { layers },
+    /// A copy whose weights are separate variables (the target critics).
+    pub fn duplicate(&self) -> Result<CriticEnsemble> {
+        Ok(CriticEnsemble {
+            params: Var::from_tensor(&self.params.as_tensor().copy()?)?,
+            sizes: self.sizes.clone(),
+            parallel: self.parallel,
         })
     }
 }

@@ -3,19 +3,15 @@
 //! Distributional Quantile Critics"), as RL-X implements it.
 
 use crate::config::Hyperparameters;
-use crate::networks::{batch, Critic, Policy};
+use crate::networks::{batch, CriticEnsemble, Policy};
 use crate::optimizer::{polyak_update, Adam};
 use crate::quantile_loss::QuantileHuberLoss;
 use crate::replay_buffer::Batch;
 use anyhow::Result;
-use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var, D};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-
-/// Critics at least this wide compute their gradients on two threads (sac measured the threshold).
-const PARALLEL_CRITICS_MIN_UNITS: usize = 128;
 
 /// Scalars of one update, for logging.
 #[derive(Clone, Copy, Debug, Default)]
@@ -34,8 +30,8 @@ pub struct UpdateMetrics {
 
 pub struct Agent {
     pub policy: Policy,
-    pub critics: Vec<Critic>,
-    pub target_critics: Vec<Critic>,
+    pub critics: CriticEnsemble,
+    pub target_critics: CriticEnsemble,
     /// log(alpha), the temperature's logarithm (learned; alpha = exp(log_alpha) stays positive).
     pub log_alpha: Var,
     pub policy_optimizer: Adam,
@@ -48,7 +44,6 @@ pub struct Agent {
     kept_atoms: usize,
     kappa: f64,
     action_dim: usize,
-    hidden_units: usize,
     device: Device,
 }
 
@@ -77,19 +72,14 @@ impl Agent {
                 hp.nr_dropped_atoms_per_net
             );
         }
-        let critics = (0..nets)
-            .map(|_| Critic::new(obs_dim, action_dim, hidden, atoms, rng, &device))
-            .collect::<Result<Vec<_>>>()?;
-        let target_critics = critics
-            .iter()
-            .map(Critic::duplicate)
-            .collect::<Result<_>>()?;
+        let critics =
+            CriticEnsemble::new((nets, atoms), obs_dim, action_dim, hidden, rng, &device)?;
+        let target_critics = critics.duplicate()?;
         // alpha starts at 1, as in RL-X.
         let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &device)?)?;
-        let critic_vars = critics.iter().flat_map(Critic::vars).collect();
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
-            critic_optimizer: Adam::new(critic_vars, hp.learning_rate),
+            critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),
             alpha_optimizer: Adam::new(vec![log_alpha.clone()], hp.learning_rate),
             policy,
             critics,
@@ -101,7 +91,6 @@ impl Agent {
             kept_atoms: nets * atoms - dropped,
             kappa: hp.huber_kappa,
             action_dim,
-            hidden_units: hidden,
             device,
         })
     }
@@ -178,12 +167,13 @@ impl Agent {
             .policy
             .sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
         let next_action = next.action.detach();
-        let next_atoms = self
+        let pooled = self
             .target_critics
-            .iter()
-            .map(|target| target.forward(&next_obs, &next_action))
-            .collect::<Result<Vec<_>>>()?;
-        let pooled = Tensor::cat(&next_atoms, D::Minus1)?.detach();
+            .forward_frozen(&next_obs, &next_action)? // (nets, batch, atoms)
+            .transpose(0, 1)? // (batch, nets, atoms)
+            .flatten_from(1)?
+            .contiguous()?
+            .detach();
         let kept = pooled
             .sort_last_dim(true)?
             .0
@@ -198,45 +188,32 @@ impl Agent {
         .contiguous()?;
 
         // Critic loss: the quantile Huber loss of each critic's atoms against the target atoms, averaged over
-        // the critics. They share no weights, so wide ones split their gradients over two threads.
-        let (nets, kappa) = (self.critics.len() as f64, self.kappa as f32);
-        let critic_loss = |critic: &Critic| -> Result<(Tensor, Tensor, GradStore)> {
-            let atoms = critic.forward(&obs, &actions)?;
-            let loss = (atoms.apply_op2(&target_atoms, QuantileHuberLoss { kappa })? / nets)?;
-            let grads = loss.backward()?;
-            Ok((atoms, loss, grads))
-        };
-        let results: Vec<Result<(Tensor, Tensor, GradStore)>> =
-            if self.hidden_units >= PARALLEL_CRITICS_MIN_UNITS && self.critics.len() > 1 {
-                let (first_half, second_half) = self.critics.split_at(self.critics.len() / 2);
-                std::thread::scope(|scope| {
-                    let second =
-                        scope.spawn(|| second_half.iter().map(critic_loss).collect::<Vec<_>>());
-                    let mut results: Vec<_> = first_half.iter().map(critic_loss).collect();
-                    results.extend(second.join().expect("critic thread panicked"));
-                    results
-                })
-            } else {
-                self.critics.iter().map(critic_loss).collect()
-            };
-        let (mut all_atoms, mut q_loss, mut stores) = (Vec::new(), 0.0f64, Vec::new());
-        for result in results {
-            let (atoms, loss, grads) = result?;
-            all_atoms.push(atoms);
-            q_loss += f64::from(loss.to_scalar::<f32>()?);
-            stores.push(grads);
+        // the critics.
+        let (nets, kappa) = (self.critics.members(), self.kappa as f32);
+        let all_atoms = self.critics.forward(&obs, &actions)?; // (nets, batch, atoms)
+        let mut critic_loss: Option<Tensor> = None;
+        for e in 0..nets {
+            let loss = all_atoms
+                .get(e)?
+                .apply_op2(&target_atoms, QuantileHuberLoss { kappa })?;
+            critic_loss = Some(match critic_loss {
+                None => loss,
+                Some(sum) => (sum + loss)?,
+            });
         }
-        let critic_grad_norm = self.critic_optimizer.step(&stores)?;
+        let critic_loss = (critic_loss.expect("at least one critic") / nets as f64)?;
+        let q_loss = f64::from(critic_loss.to_scalar::<f32>()?);
+        let grads = critic_loss.backward()?;
+        let critic_grad_norm = self.critic_optimizer.step(&[grads])?;
 
         // Policy loss: E[alpha log pi(a|s) - Q(s, a)] with Q the mean of all critics' atoms (no truncation
         // here), a reparameterised so the gradient flows through the critics (their weights frozen).
         let sample = self.policy.sample(&obs, &self.noise(obs.dim(0)?, rng)?)?;
-        let atoms_pi = self
+        let q_pi = self
             .critics
-            .iter()
-            .map(|critic| critic.forward_frozen(&obs, &sample.action))
-            .collect::<Result<Vec<_>>>()?;
-        let q_pi = Tensor::cat(&atoms_pi, D::Minus1)?.mean(D::Minus1)?;
+            .forward_frozen(&obs, &sample.action)?
+            .mean(2)?
+            .mean(0)?;
         let policy_loss = ((&sample.log_prob * alpha)? - &q_pi)?.mean_all()?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
@@ -258,9 +235,7 @@ impl Agent {
             entropy_loss: entropy_loss.to_scalar::<f32>()? as f64,
             entropy: -(log_prob.mean_all()?.to_scalar::<f32>()? as f64),
             alpha,
-            q_value: Tensor::cat(&all_atoms, D::Minus1)?
-                .mean_all()?
-                .to_scalar::<f32>()? as f64,
+            q_value: all_atoms.mean_all()?.to_scalar::<f32>()? as f64,
             policy_grad_norm,
             critic_grad_norm,
             entropy_grad_norm,
@@ -269,9 +244,6 @@ impl Agent {
 
     /// Polyak averaging: target <- (1 - tau) target + tau critic.
     fn update_targets(&mut self) -> Result<()> {
-        for (target, critic) in self.target_critics.iter().zip(&self.critics) {
-            polyak_update(&target.vars(), &critic.vars(), self.tau)?;
-        }
-        Ok(())
+        polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)
     }
 }
