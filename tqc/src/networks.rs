@@ -209,7 +209,9 @@ impl CriticEnsemble {
     }
 
     pub fn members(&self) -> usize {
-        self.params.dim(0).expect("a (members, per-member) variable")
+        self.params
+            .dim(0)
+            .expect("a (members, per-member) variable")
     }
 
     fn run(&self, params: &Tensor, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
