@@ -161,6 +161,8 @@ pub struct NStepCollector {
     obs_dim: usize,
     /// (observation, action, reward) of the pending steps, oldest first.
     pending: std::collections::VecDeque<(Vec<f32>, Vec<f32>, f32)>,
+    /// Observation and action vectors of stored steps, reused so a step allocates nothing.
+    spare: Vec<(Vec<f32>, Vec<f32>)>,
 }
 
 impl NStepCollector {
@@ -170,6 +172,7 @@ impl NStepCollector {
             gamma: gamma as f32,
             obs_dim,
             pending: std::collections::VecDeque::with_capacity(n),
+            spare: Vec::with_capacity(n),
         }
     }
 
@@ -184,8 +187,12 @@ impl NStepCollector {
         episode_ended: bool,
     ) {
         debug_assert_eq!(next_obs.len(), self.obs_dim);
-        self.pending
-            .push_back((obs.to_vec(), action.to_vec(), reward));
+        let (mut o, mut a) = self.spare.pop().unwrap_or_default();
+        o.clear();
+        o.extend_from_slice(obs);
+        a.clear();
+        a.extend_from_slice(action);
+        self.pending.push_back((o, a, reward));
         let complete = |pending: &std::collections::VecDeque<(Vec<f32>, Vec<f32>, f32)>| {
             let mut sum = 0.0f32;
             let mut discount = 1.0f32;
@@ -200,11 +207,13 @@ impl NStepCollector {
                 let (sum, discount) = complete(&self.pending);
                 let (o, a, _) = self.pending.pop_front().expect("not empty");
                 buffer.push(&o, &a, sum, next_obs, discount);
+                self.spare.push((o, a));
             }
         } else if self.pending.len() == self.n {
             let (sum, discount) = complete(&self.pending);
             let (o, a, _) = self.pending.pop_front().expect("n pending");
             buffer.push(&o, &a, sum, next_obs, discount);
+            self.spare.push((o, a));
         }
     }
 }
