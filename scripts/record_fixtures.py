@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Records Gymnasium reference traces that the Rust conformance tests replay.
+"""Records Gymnasium (and dm_control) reference traces that the Rust conformance tests replay.
 
 For each environment and start: reset Gymnasium's env with a seed, read the physical state
 (`env.unwrapped.state` for classic control, `data.qpos`/`data.qvel` for MuJoCo), then step with a fixed
@@ -8,8 +8,11 @@ step. The Rust test sets the same state and replays the actions, so the two rand
 our ChaCha8) never need to agree. MuJoCo traces use the `mujoco==3.17.0` bindings, the same physics binary
 rlx-rs links.
 
-Usage: scripts/fixtures [classic|mujoco]  (runs this with the pinned packages of .venv)
-Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/mujoco/<id>.json.gz
+DeepMind Control traces (`dmc`) come from `dm-control==1.0.50` on the same MuJoCo; they start from dm_control's
+own random initial state (recorded as qpos/qvel, plus the reacher's target) and run whole 1000-step episodes.
+
+Usage: scripts/fixtures [classic|mujoco|dmc]  (runs this with the pinned packages of .venv)
+Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/{mujoco,dmc}/<id>.json.gz
 """
 
 import argparse
@@ -150,9 +153,112 @@ def record_mujoco(out):
         print(f"{env_id}: {len(episodes)} starts, lengths {lengths}, {ends} terminated -> {path}")
 
 
+# (env id, dm_control domain, task): the tasks `envs` implements.
+DMC_TASKS = [(f"dmc/{domain}-{task}", domain, task) for domain, task in [
+    ("cartpole", "balance"), ("cartpole", "balance_sparse"), ("cartpole", "swingup"), ("cartpole", "swingup_sparse"),
+    ("cheetah", "run"), ("walker", "stand"), ("walker", "walk"), ("walker", "run"), ("hopper", "stand"),
+    ("hopper", "hop"), ("reacher", "easy"), ("reacher", "hard"), ("finger", "spin"), ("ball_in_cup", "catch"),
+    ("pendulum", "swingup")]]
+DMC_STARTS = 2
+
+
+def ball_in_cup_start(physics):
+    """The ball resting in the cup's target zone: the ball's slide offsets that put it on the target site."""
+    qpos = np.zeros(physics.model.nq)
+    with physics.reset_context():
+        physics.data.qpos[:] = qpos
+    target, ball = physics.named.data.site_xpos["target"], physics.named.data.xpos["ball"]
+    qpos[physics.model.jnt_qposadr[physics.model.name2id("ball_x", "joint")]] = target[0] - ball[0]
+    qpos[physics.model.jnt_qposadr[physics.model.name2id("ball_z", "joint")]] = target[2] - ball[2]
+    return qpos, np.zeros(physics.model.nv)
+
+
+def finger_spinning_start(physics):
+    """The spinner already turning at -20 rad/s (the reward pays below -15)."""
+    qpos, qvel = physics.data.qpos.copy(), np.zeros(physics.model.nv)
+    qvel[physics.model.jnt_dofadr[physics.model.name2id("hinge", "joint")]] = -20.0
+    return qpos, qvel
+
+
+def still_start(qpos):
+    return lambda physics: (np.asarray(qpos, dtype=np.float64), np.zeros(physics.model.nv))
+
+
+# Second starts for tasks whose rewards random actions rarely earn, chosen so the trace covers the paid branch.
+DMC_REWARDING_STARTS = {
+    "dmc/cartpole-swingup_sparse": still_start([0.0, 0.01]),
+    "dmc/cartpole-balance_sparse": still_start([0.0, 0.0]),
+    "dmc/hopper-stand": lambda physics: (np.zeros(physics.model.nq), np.zeros(physics.model.nv)),
+    "dmc/hopper-hop": lambda physics: (np.zeros(physics.model.nq), np.zeros(physics.model.nv)),
+    "dmc/finger-spin": finger_spinning_start,
+    "dmc/ball_in_cup-catch": ball_in_cup_start,
+    "dmc/pendulum-swingup": still_start([0.02]),
+}
+
+
+def dmc_task_state(env_id, physics):
+    """Model parameters the task randomises per episode (what Rust's `set_state` takes as `task`)."""
+    if env_id.startswith("dmc/reacher-"):
+        return physics.named.model.geom_pos["target", ["x", "y"]].tolist()
+    return []
+
+
+def flat(observation):
+    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in observation.values()])
+
+
+def record_dmc_start(env_id, domain, task, seed):
+    """One whole episode (1000 steps, ending in truncation) from dm_control's own random start (or, for the
+    second start of a task with a sparse reward, a start in its paid region: DMC_REWARDING_STARTS). The start is
+    re-imposed through `reset_context` (reset, set qpos/qvel, forward without actuation), exactly what Rust's
+    `set_state` does, so solver warm starts and the clock agree too. Actions are uniform in [-1, 1] at
+    float32 precision; the second start scales them by 0.3."""
+    from dm_control import suite
+    env = suite.load(domain, task, task_kwargs={"random": seed})
+    env.reset()
+    physics = env.physics
+    qpos, qvel = physics.data.qpos.copy(), physics.data.qvel.copy()
+    if seed == 2 and env_id in DMC_REWARDING_STARTS:
+        qpos, qvel = DMC_REWARDING_STARTS[env_id](physics)
+    with physics.reset_context():
+        physics.data.qpos[:] = qpos
+        physics.data.qvel[:] = qvel
+    obs = flat(env.task.get_observation(physics))
+    rng = np.random.default_rng(seed)
+    scale = 1.0 if seed % 2 == 1 else 0.3
+    nu = env.action_spec().shape[0]
+    episode = {"seed": seed, "policy": "random" if scale == 1.0 else "gentle", "qpos": qpos.tolist(),
+               "qvel": qvel.tolist(), "task": dmc_task_state(env_id, physics),
+               "initial_observation": [f32(v) for v in obs], "actions": [], "steps": []}
+    while True:
+        action = (rng.uniform(-1, 1, nu) * scale).astype(np.float32)
+        step = env.step(action.astype(np.float64))
+        episode["actions"].append([f32(v) for v in action])
+        episode["steps"].append({"observation": [f32(v) for v in flat(step.observation)],
+                                 "reward": float(step.reward), "terminated": False, "truncated": step.last(),
+                                 "info": {}})
+        if step.last():
+            return episode
+
+
+def record_dmc(out):
+    out.mkdir(parents=True, exist_ok=True)
+    import importlib.metadata
+    import mujoco
+    for env_id, domain, task in DMC_TASKS:
+        episodes = [record_dmc_start(env_id, domain, task, seed) for seed in range(1, DMC_STARTS + 1)]
+        document = {"env_id": env_id, "dm_control_version": importlib.metadata.version("dm-control"),
+                    "mujoco_version": mujoco.__version__, "episodes": episodes}
+        path = out / f"{env_id[len('dmc/'):]}.json.gz"
+        with gzip.GzipFile(path, "wb", mtime=0) as f:
+            f.write(to_json(document).encode())
+        returns = [round(sum(s["reward"] for s in e["steps"]), 1) for e in episodes]
+        print(f"{env_id}: {len(episodes)} episodes, returns {returns} -> {path}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "all"], default="all")
+    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "dmc", "all"], default="all")
     parser.add_argument("--out", default=pathlib.Path(__file__).resolve().parent.parent / "envs/tests/fixtures",
                         type=pathlib.Path)
     args = parser.parse_args()
@@ -160,6 +266,8 @@ def main():
         record_mujoco(args.out / "mujoco")
     if args.family in ("classic", "all"):
         record_classic(args.out / "classic")
+    if args.family in ("dmc", "all"):
+        record_dmc(args.out / "dmc")
 
 
 def record_classic(out):

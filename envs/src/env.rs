@@ -42,12 +42,17 @@ impl Step {
 pub enum PhysicalState {
     /// Gymnasium's `env.unwrapped.state` vector (classic control).
     Vector(Vec<f64>),
-    /// MuJoCo generalised positions and velocities.
-    QposQvel { qpos: Vec<f64>, qvel: Vec<f64> },
+    /// MuJoCo generalised positions and velocities, plus (DeepMind Control tasks that randomise their model,
+    /// such as the reacher's target) the task state; empty for every other env.
+    QposQvel {
+        qpos: Vec<f64>,
+        qvel: Vec<f64>,
+        task: Vec<f64>,
+    },
 }
 
 impl PhysicalState {
-    /// Parses `{"state": [...]}` or `{"qpos": [...], "qvel": [...]}`.
+    /// Parses `{"state": [...]}` or `{"qpos": [...], "qvel": [...]}` (optionally with `"task": [...]`).
     pub fn from_json(value: &serde_json::Value) -> Result<PhysicalState> {
         let numbers = |key: &str| -> Result<Option<Vec<f64>>> {
             match value.get(key) {
@@ -59,11 +64,18 @@ impl PhysicalState {
             }
         };
         match (numbers("state")?, numbers("qpos")?, numbers("qvel")?) {
-            (Some(state), None, None) => Ok(PhysicalState::Vector(state)),
-            (None, Some(qpos), Some(qvel)) => Ok(PhysicalState::QposQvel { qpos, qvel }),
+            (Some(state), None, None) if value.get("task").is_none() => {
+                Ok(PhysicalState::Vector(state))
+            }
+            (None, Some(qpos), Some(qvel)) => Ok(PhysicalState::QposQvel {
+                qpos,
+                qvel,
+                task: numbers("task")?.unwrap_or_default(),
+            }),
             _ => bail!(
                 "an initial state is {{\"state\": [...]}} (classic control) or \
-                 {{\"qpos\": [...], \"qvel\": [...]}} (MuJoCo), got {value}"
+                 {{\"qpos\": [...], \"qvel\": [...]}} (MuJoCo; DeepMind Control tasks may add \"task\": [...]), \
+                 got {value}"
             ),
         }
     }

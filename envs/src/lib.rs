@@ -6,9 +6,11 @@
 //! - [`registry`]: [`make`] by Gymnasium id or short name, and the algorithm/env compatibility check.
 //! - [`classic`]: CartPole, Pendulum, MountainCar (both), Acrobot, exactly as Gymnasium 1.x.
 //! - [`mujoco`]: Gymnasium's MuJoCo suite, v5 and v4, on mujoco-rs and the same MuJoCo binary.
+//! - [`dmc`]: DeepMind Control Suite tasks (`dmc/cheetah-run`...), on the same MuJoCo binary as dm_control.
 //! - [`logging`]: the run folder, `progress.csv`, TensorBoard event files and console output.
 
 pub mod classic;
+pub mod dmc;
 pub mod env;
 pub mod logging;
 pub mod mujoco;

@@ -1,6 +1,7 @@
 //! Names of the environments `envs` provides, and the checks an algorithm makes on them.
 
 use crate::classic;
+use crate::dmc;
 use crate::env::{Env, EnvSpec, TimeLimit};
 use crate::mujoco::{self, Version};
 use crate::spaces::SpaceKind;
@@ -29,6 +30,18 @@ macro_rules! mujoco {
             short_name: $short,
             family: "mujoco",
             new: || mujoco::$env::make(Version::$version),
+        }
+    };
+}
+
+/// A DeepMind Control Suite task: its id is also its short name.
+macro_rules! dmc {
+    ($id:literal, $make:expr) => {
+        Registration {
+            id: $id,
+            short_name: $id,
+            family: "dm control",
+            new: || $make,
         }
     };
 }
@@ -116,6 +129,36 @@ static REGISTRY: &[Registration] = &[
         HumanoidStandup,
         V4
     ),
+    dmc!(
+        "dmc/cartpole-balance",
+        dmc::Cartpole::make("cartpole-balance", false, false)
+    ),
+    dmc!(
+        "dmc/cartpole-balance_sparse",
+        dmc::Cartpole::make("cartpole-balance_sparse", false, true)
+    ),
+    dmc!(
+        "dmc/cartpole-swingup",
+        dmc::Cartpole::make("cartpole-swingup", true, false)
+    ),
+    dmc!(
+        "dmc/cartpole-swingup_sparse",
+        dmc::Cartpole::make("cartpole-swingup_sparse", true, true)
+    ),
+    dmc!("dmc/cheetah-run", dmc::Cheetah::make()),
+    dmc!("dmc/walker-stand", dmc::Walker::make("walker-stand", 0.0)),
+    dmc!("dmc/walker-walk", dmc::Walker::make("walker-walk", 1.0)),
+    dmc!("dmc/walker-run", dmc::Walker::make("walker-run", 8.0)),
+    dmc!("dmc/hopper-stand", dmc::Hopper::make("hopper-stand", false)),
+    dmc!("dmc/hopper-hop", dmc::Hopper::make("hopper-hop", true)),
+    dmc!("dmc/reacher-easy", dmc::Reacher::make("reacher-easy", 0.05)),
+    dmc!(
+        "dmc/reacher-hard",
+        dmc::Reacher::make("reacher-hard", 0.015)
+    ),
+    dmc!("dmc/finger-spin", dmc::Finger::make()),
+    dmc!("dmc/ball_in_cup-catch", dmc::BallInCup::make()),
+    dmc!("dmc/pendulum-swingup", dmc::Pendulum::make()),
 ];
 
 /// Every environment `envs` can make, in `envs list` order.

@@ -86,6 +86,7 @@ fn wrong_state_shapes_are_errors() {
     let short = PhysicalState::QposQvel {
         qpos: vec![0.0; 3],
         qvel: vec![0.0; 6],
+        task: Vec::new(),
     };
     let message = env.set_state(&short, &mut obs).unwrap_err().to_string();
     assert!(

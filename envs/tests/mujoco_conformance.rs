@@ -1,6 +1,7 @@
-//! Replays Gymnasium's MuJoCo traces (recorded by `scripts/record_fixtures.py` with the `mujoco==3.17.0`
-//! bindings, the binary rlx-rs links) and requires agreement at every step: observation, reward and every
-//! `info` value we report within 1e-6 (relative, or absolute below 1), terminated and truncated exactly.
+//! Replays Gymnasium's MuJoCo traces and dm_control's DeepMind Control Suite traces (recorded by
+//! `scripts/record_fixtures.py` with the `mujoco==3.17.0` bindings, the binary rlx-rs links) and requires
+//! agreement at every step: observation, reward and every `info` value we report within 1e-6 (relative, or
+//! absolute below 1), terminated and truncated exactly.
 
 mod common;
 
@@ -24,6 +25,9 @@ struct Episode {
     policy: String,
     qpos: Vec<f64>,
     qvel: Vec<f64>,
+    /// The DeepMind Control task state (the reacher's target); absent from Gymnasium traces.
+    #[serde(default)]
+    task: Vec<f64>,
     initial_observation: Vec<f32>,
     actions: Vec<Vec<f32>>,
     steps: Vec<Expected>,
@@ -46,13 +50,16 @@ fn assert_observation(context: &str, actual: &[f32], expected: &[f32]) {
     common::assert_observation(context, actual, expected, TOLERANCE);
 }
 
-fn replay(env_id: &str) {
+/// Replays `tests/fixtures/<family>/<file>.json.gz`, the trace of `env_id`.
+fn replay(family: &str, env_id: &str) {
+    let file = env_id.strip_prefix("dmc/").unwrap_or(env_id);
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/mujoco")
-        .join(format!("{env_id}.json.gz"));
+        .join("tests/fixtures")
+        .join(family)
+        .join(format!("{file}.json.gz"));
     let file = std::fs::File::open(&path).unwrap_or_else(|e| {
         panic!(
-            "{}: {e} (regenerate with scripts/fixtures mujoco)",
+            "{}: {e} (regenerate with scripts/fixtures {family})",
             path.display()
         )
     });
@@ -74,6 +81,7 @@ fn replay(env_id: &str) {
         let state = PhysicalState::QposQvel {
             qpos: episode.qpos.clone(),
             qvel: episode.qvel.clone(),
+            task: episode.task.clone(),
         };
         env.set_state(&state, &mut observation).unwrap();
         assert_observation(
@@ -113,17 +121,18 @@ fn replay(env_id: &str) {
 }
 
 macro_rules! conformance_tests {
-    ($($test:ident: $id:literal,)*) => {
+    ($family:literal: $($test:ident: $id:literal,)*) => {
         $(
             #[test]
             fn $test() {
-                replay($id);
+                replay($family, $id);
             }
         )*
     };
 }
 
 conformance_tests! {
+    "mujoco":
     humanoid_v5: "Humanoid-v5",
     humanoid_v4: "Humanoid-v4",
     half_cheetah_v5: "HalfCheetah-v5",
@@ -145,4 +154,23 @@ conformance_tests! {
     humanoid_standup_v5: "HumanoidStandup-v5",
     humanoid_standup_v4: "HumanoidStandup-v4",
     pusher_v5: "Pusher-v5",
+}
+
+conformance_tests! {
+    "dmc":
+    dmc_cartpole_balance: "dmc/cartpole-balance",
+    dmc_cartpole_balance_sparse: "dmc/cartpole-balance_sparse",
+    dmc_cartpole_swingup: "dmc/cartpole-swingup",
+    dmc_cartpole_swingup_sparse: "dmc/cartpole-swingup_sparse",
+    dmc_cheetah_run: "dmc/cheetah-run",
+    dmc_walker_stand: "dmc/walker-stand",
+    dmc_walker_walk: "dmc/walker-walk",
+    dmc_walker_run: "dmc/walker-run",
+    dmc_hopper_stand: "dmc/hopper-stand",
+    dmc_hopper_hop: "dmc/hopper-hop",
+    dmc_reacher_easy: "dmc/reacher-easy",
+    dmc_reacher_hard: "dmc/reacher-hard",
+    dmc_finger_spin: "dmc/finger-spin",
+    dmc_ball_in_cup_catch: "dmc/ball_in_cup-catch",
+    dmc_pendulum_swingup: "dmc/pendulum-swingup",
 }

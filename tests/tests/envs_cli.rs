@@ -284,3 +284,52 @@ fn missing_mujoco_assets_name_the_setup_command() {
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
+
+#[test]
+fn missing_dm_control_assets_name_the_setup_command() {
+    let output = std::process::Command::new(rlx_tests::binary("envs", "envs"))
+        .args(["info", "dmc/walker-walk"])
+        .env("RLX_DMC_ASSETS", "/nonexistent/dmc")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8(output.stderr).unwrap();
+    assert!(
+        stderr.contains("scripts/setup") && stderr.contains("walker.xml"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn dm_control_traces_start_from_qpos_qvel_and_the_task_state() {
+    let state = r#"{"qpos": [0.0, 0.0], "qvel": [0.0, 0.0], "task": [0.1, 0.05]}"#;
+    let output = std::process::Command::new(rlx_tests::binary("envs", "envs"))
+        .args([
+            "trace",
+            "dmc/reacher-easy",
+            "--seed",
+            "1",
+            "--random-actions",
+            "3",
+        ])
+        .args(["--init-state", state])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8(output.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4);
+    let start: Vec<f32> = serde_json::from_value(lines[0]["observation"].clone()).unwrap();
+    // qpos, then target minus fingertip: with both joints at 0 the fingertip lies on the x axis, so the
+    // y component is the target's y.
+    assert_eq!(&start[..2], &[0.0, 0.0]);
+    assert!((start[3] - 0.05).abs() < 1e-6, "{start:?}");
+}

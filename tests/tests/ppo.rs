@@ -98,6 +98,41 @@ fn cartpole_learns_seed_3() {
     std::fs::remove_dir_all(learns("CartPole-v1", "3", 475.0, &[])).unwrap();
 }
 
+/// DeepMind Control's cartpole-swingup with CleanRL's PPO settings for dm_control (one env, 2048-step
+/// rollouts, 32 minibatches, 64 units, observation and reward normalisation, annealed learning rate).
+/// Over 1M steps this reaches 858-878 (3 seeds, BENCHMARKS.md; CleanRL reports ~640); 200k steps (~15 s)
+/// is where seed 1 passes 400, so 300 is a margin that still needs a swing-up (random play earns < 30).
+#[test]
+fn dmc_cartpole_swingup_learns_seed_1() {
+    let runs = runs_dir("dmc-cartpole-swingup");
+    let stdout = train(
+        &runs,
+        &[
+            "--env",
+            "dmc/cartpole-swingup",
+            "--seed",
+            "1",
+            "--total-timesteps",
+            "200000",
+            "--nr-hidden-units",
+            "64",
+            "--normalize-observations",
+            "--normalize-rewards",
+            "--anneal-learning-rate",
+            "--save-model",
+            "false",
+        ],
+    );
+    let mean = last_10_episode_mean(&stdout);
+    assert!(mean >= 300.0, "mean of the last 10 episodes {mean} < 300");
+    let lengths = &progress(&runs)["rollout/episode_length"];
+    assert!(
+        lengths.iter().all(|l| l.is_empty() || l == "1000"),
+        "DeepMind Control episodes are 1000 steps: {lengths:?}"
+    );
+    std::fs::remove_dir_all(runs).unwrap();
+}
+
 #[test]
 fn inverted_pendulum_learns_seed_1_and_the_saved_model_tests() {
     let runs = learns("InvertedPendulum-v5", "1", 900.0, &["--save-model"]);

@@ -31,7 +31,7 @@ enum Command {
         name: String,
         #[arg(long)]
         seed: u64,
-        /// Physical state to start from: {"state": [...]} (classic control) or {"qpos": [...], "qvel": [...]}.
+        /// Physical state to start from: {"state": [...]} (classic control) or {"qpos": [...], "qvel": [...]} (MuJoCo; the DeepMind Control reacher adds "task": [target x, y]).
         #[arg(long)]
         init_state: Option<String>,
         /// File of JSON lines, one action array per line.

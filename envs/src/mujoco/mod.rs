@@ -175,7 +175,7 @@ impl Simulation {
 }
 
 /// mujoco-rs panics on a library of another version; say what to do instead.
-fn check_library_version() -> Result<()> {
+pub(crate) fn check_library_version() -> Result<()> {
     let linked = unsafe { mujoco_rs::mujoco_c::mj_version() } as u32;
     let expected = mujoco_rs::mujoco_c::mjVERSION_HEADER;
     if linked != expected {
@@ -189,7 +189,7 @@ fn check_library_version() -> Result<()> {
 
 /// Sends MuJoCo's warnings and errors to stderr, each distinct one once, instead of MuJoCo's default: stdout (where it
 /// would corrupt `envs trace` output) and a `MUJOCO_LOG.TXT` in the working directory.
-fn route_mujoco_messages() {
+pub(crate) fn route_mujoco_messages() {
     static ROUTED: Once = Once::new();
     fn print_once(message: &MjLogMessage) {
         static SEEN: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
@@ -336,12 +336,18 @@ impl<T: Task> Env for MujocoEnv<T> {
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
-        let PhysicalState::QposQvel { qpos, qvel } = state else {
+        let PhysicalState::QposQvel { qpos, qvel, task } = state else {
             bail!(
                 "env `{}` is a MuJoCo env: give its state as {{\"qpos\": [...], \"qvel\": [...]}}",
                 self.spec.id
             );
         };
+        if !task.is_empty() {
+            bail!(
+                "env `{}` has no task state (only DeepMind Control tasks do); give qpos and qvel",
+                self.spec.id
+            );
+        }
         let (nq, nv) = (self.sim.nq(), self.sim.nv());
         if qpos.len() != nq || qvel.len() != nv {
             bail!(
