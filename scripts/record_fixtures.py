@@ -11,8 +11,10 @@ rlx-rs links.
 DeepMind Control traces (`dmc`) come from `dm-control==1.0.50` on the same MuJoCo; they start from dm_control's
 own random initial state (recorded as qpos/qvel, plus the reacher's target) and run whole 1000-step episodes.
 
-Usage: scripts/fixtures [classic|mujoco|dmc]  (runs this with the pinned packages of .venv)
-Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/{mujoco,dmc}/<id>.json.gz
+Atari traces (`atari`) are the raw ALE emulator of `ale-py==0.12.1`, frame by frame, without sticky actions.
+
+Usage: scripts/fixtures [classic|mujoco|dmc|atari]  (runs this with the pinned packages of .venv)
+Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/{mujoco,dmc,atari}/<id>.json.gz
 """
 
 import argparse
@@ -256,9 +258,63 @@ def record_dmc(out):
         print(f"{env_id}: {len(episodes)} episodes, returns {returns} -> {path}")
 
 
+ATARI_GAMES = ["pong", "breakout", "space_invaders"]
+ATARI_FRAMES = 3000
+
+
+def fnv1a64(data):
+    """FNV-1a, 64 bits: the frame digest the Rust test computes too."""
+    h = 0xCBF29CE484222325
+    for b in data:
+        h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return f"{h:016x}"
+
+
+def record_atari(out):
+    """The raw emulator (ALE 0.12.1, frame skip 1, no sticky actions, random seed 0): ATARI_FRAMES frames of
+    random minimal-set actions, each held for 1-8 frames, resetting the game when it ends. Per frame: the
+    action, reward, lives, game over, and digests of the grayscale screen (and, every 50 frames, RGB)."""
+    out.mkdir(parents=True, exist_ok=True)
+    import ale_py
+    from ale_py import roms
+    for game in ATARI_GAMES:
+        ale = ale_py.ALEInterface()
+        ale.setLoggerMode(ale_py.LoggerMode.Error)
+        ale.setInt("random_seed", 0)
+        ale.setFloat("repeat_action_probability", 0.0)
+        ale.setInt("frame_skip", 1)
+        ale.setInt("max_num_frames_per_episode", 108_000)
+        ale.loadROM(roms.get_rom_path(game))
+        actions = [a.value for a in ale.getMinimalActionSet()]
+        rng = np.random.default_rng(0)
+        frames, action, hold = [], actions[0], 0
+        for t in range(ATARI_FRAMES):
+            if hold == 0:
+                action, hold = actions[rng.integers(len(actions))], int(rng.integers(1, 9))
+            hold -= 1
+            reward = ale.act(ale_py.Action(action))
+            frame = {"action": action, "reward": int(reward), "lives": int(ale.lives()),
+                     "game_over": bool(ale.game_over(with_truncation=False)),
+                     "gray": fnv1a64(ale.getScreenGrayscale().tobytes())}
+            if t % 50 == 0:
+                frame["rgb"] = fnv1a64(ale.getScreenRGB().tobytes())
+            frames.append(frame)
+            if frame["game_over"]:
+                ale.reset_game()
+                frames[-1]["reset"] = True
+        document = {"game": game, "ale_py_version": ale_py.__version__, "minimal_actions": actions,
+                    "frames": frames}
+        path = out / f"{game}.json.gz"
+        with gzip.GzipFile(path, "wb", mtime=0) as f:
+            f.write((json.dumps(document, separators=(",", ":")).replace('{"action"', '\n{"action"') + "\n").encode())
+        score = sum(f["reward"] for f in frames)
+        resets = sum("reset" in f for f in frames)
+        print(f"{game}: {len(frames)} frames, score {score}, {resets} game overs -> {path}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "dmc", "all"], default="all")
+    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "dmc", "atari", "all"], default="all")
     parser.add_argument("--out", default=pathlib.Path(__file__).resolve().parent.parent / "envs/tests/fixtures",
                         type=pathlib.Path)
     args = parser.parse_args()
@@ -268,6 +324,8 @@ def main():
         record_classic(args.out / "classic")
     if args.family in ("dmc", "all"):
         record_dmc(args.out / "dmc")
+    if args.family in ("atari", "all"):
+        record_atari(args.out / "atari")
 
 
 def record_classic(out):

@@ -162,6 +162,7 @@ fn train(config: &Config) -> Result<()> {
     let hp = &config.hp;
     let mut vec_env = config.env.make_vec(config.seed)?;
     let spec = vec_env.spec().clone();
+    envs::require_vector_observations(&spec, "aqe")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "aqe")?;
     let bounds = action_bounds(&spec.action_space, &spec.id)?;
     let (obs_dim, action_dim, nr_envs) = (
@@ -454,6 +455,7 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     }
     let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
+    envs::require_vector_observations(&spec, "aqe")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "aqe")?;
     let (obs_dim, action_dim) = (
         spec.observation_space.flat_dim(),

@@ -97,6 +97,19 @@ pub trait Env: Send {
         let _ = (state, observation);
         bail!("env `{}` cannot be set to a given state", self.spec().id)
     }
+
+    /// True for envs whose training episodes are not the episodes to report: an Atari training episode
+    /// ends with each lost life and pays clipped rewards, while the score that matters is the whole game's.
+    /// [`crate::VecEnv`] then reports [`Env::finished_episode`] instead of summing step rewards.
+    fn reports_own_episodes(&self) -> bool {
+        false
+    }
+
+    /// With [`Env::reports_own_episodes`]: the (return, length) of the episode that ended in the last step,
+    /// if one did.
+    fn finished_episode(&mut self) -> Option<(f64, usize)> {
+        None
+    }
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -111,6 +124,12 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
         (**self).set_state(state, observation)
+    }
+    fn reports_own_episodes(&self) -> bool {
+        (**self).reports_own_episodes()
+    }
+    fn finished_episode(&mut self) -> Option<(f64, usize)> {
+        (**self).finished_episode()
     }
 }
 
@@ -155,5 +174,13 @@ impl<E: Env> Env for TimeLimit<E> {
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {
         self.inner.set_state(state, observation)
+    }
+
+    fn reports_own_episodes(&self) -> bool {
+        self.inner.reports_own_episodes()
+    }
+
+    fn finished_episode(&mut self) -> Option<(f64, usize)> {
+        self.inner.finished_episode()
     }
 }

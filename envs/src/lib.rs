@@ -7,8 +7,11 @@
 //! - [`classic`]: CartPole, Pendulum, MountainCar (both), Acrobot, exactly as Gymnasium 1.x.
 //! - [`mujoco`]: Gymnasium's MuJoCo suite, v5 and v4, on mujoco-rs and the same MuJoCo binary.
 //! - [`dmc`]: DeepMind Control Suite tasks (`dmc/cheetah-run`...), on the same MuJoCo binary as dm_control.
+//! - `atari` (feature `atari`): Atari 2600 games on the Arcade Learning Environment, `ALE/<Game>-v5`.
 //! - [`logging`]: the run folder, `progress.csv`, TensorBoard event files and console output.
 
+#[cfg(feature = "atari")]
+pub mod atari;
 pub mod classic;
 pub mod dmc;
 pub mod env;
@@ -20,6 +23,6 @@ pub mod spaces;
 pub mod vector;
 
 pub use env::{Env, EnvSpec, PhysicalState, Step, TimeLimit};
-pub use registry::{lookup, make, registered, require_action_space};
+pub use registry::{lookup, make, registered, require_action_space, require_vector_observations};
 pub use spaces::{Space, SpaceKind};
 pub use vector::{EnvArgs, EpisodeEnd, VecEnv, VecStep};

@@ -199,9 +199,48 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
     if normalized(name) == crate::socket::SOCKET_ENV_ID {
         bail!("`socket` envs are served by clients over TCP: give `--env socket` (with --port, --ip) to an algorithm crate, or make them with `EnvArgs::make_vec` or `envs::socket::make_socket_envs`");
     }
+    if let Some(id) = atari_id(name) {
+        return make_atari(&id);
+    }
     let registration = lookup(name)?;
     let env = (registration.new)().with_context(|| format!("making env `{}`", registration.id))?;
     Ok(Box::new(TimeLimit::new(env)))
+}
+
+/// `ALE/<Game>-v5` (any case of the `ALE/` prefix) as its canonical id, for any name that asks for Atari.
+fn atari_id(name: &str) -> Option<String> {
+    let (prefix, rest) = name.split_at_checked(4)?;
+    prefix
+        .eq_ignore_ascii_case("ale/")
+        .then(|| format!("ALE/{rest}"))
+}
+
+#[cfg(feature = "atari")]
+fn make_atari(id: &str) -> Result<Box<dyn Env>> {
+    let env = crate::atari::make(id).with_context(|| format!("making env `{id}`"))?;
+    Ok(Box::new(TimeLimit::new(env)))
+}
+
+#[cfg(not(feature = "atari"))]
+fn make_atari(id: &str) -> Result<Box<dyn Env>> {
+    bail!(
+        "env `{id}` is an Atari game: Atari needs the `atari` feature (the GPL-2.0 Arcade Learning \
+         Environment, compiled from source), e.g. `cargo run --release -p ppo --features atari -- --env {id}`"
+    )
+}
+
+/// Fails with a message naming the env and its image observations unless they are flat vectors: `algorithm`
+/// has MLP networks only.
+pub fn require_vector_observations(spec: &EnvSpec, algorithm: &str) -> Result<()> {
+    if spec.observation_space.kind() == SpaceKind::Image {
+        bail!(
+            "env `{}` has image observations ({}); {algorithm} has MLP networks for vector observations \
+             only: use ppo, whose CNN policy takes images",
+            spec.id,
+            spec.observation_space
+        );
+    }
+    Ok(())
 }
 
 /// Fails with a message naming the env, its action space and what `algorithm` supports, unless the env's

@@ -2,6 +2,7 @@
 //!
 //! Observations are always flat `f32` vectors. Actions are `f32` slices too: a continuous action is a vector
 //! inside the box, a discrete action is one element holding the chosen index (`[1.0]` means action 1).
+//! Image observations (Atari) are `u8` pixels in channel-major (CHW) order, each carried as an `f32`.
 
 use rand::Rng;
 use serde::Serialize;
@@ -19,6 +20,13 @@ pub enum Space {
     },
     /// One of `n` choices, `0..n`.
     Discrete { n: usize },
+    /// Images of `channels x height x width` pixels with values 0-255 (`u8`), channel-major (CHW): the flat
+    /// index of channel c, row y, column x is `(c * height + y) * width + x`. Observations only.
+    Image {
+        channels: usize,
+        height: usize,
+        width: usize,
+    },
 }
 
 /// Which kind of space an algorithm needs; see [`crate::require_action_space`].
@@ -26,6 +34,7 @@ pub enum Space {
 pub enum SpaceKind {
     Continuous,
     Discrete,
+    Image,
 }
 
 impl fmt::Display for SpaceKind {
@@ -33,6 +42,7 @@ impl fmt::Display for SpaceKind {
         f.write_str(match self {
             SpaceKind::Continuous => "continuous (Box)",
             SpaceKind::Discrete => "discrete",
+            SpaceKind::Image => "image",
         })
     }
 }
@@ -57,6 +67,7 @@ impl Space {
         match self {
             Space::Box { .. } => SpaceKind::Continuous,
             Space::Discrete { .. } => SpaceKind::Discrete,
+            Space::Image { .. } => SpaceKind::Image,
         }
     }
 
@@ -65,6 +76,11 @@ impl Space {
         match self {
             Space::Box { low, .. } => low.len(),
             Space::Discrete { .. } => 1,
+            Space::Image {
+                channels,
+                height,
+                width,
+            } => channels * height * width,
         }
     }
 
@@ -81,6 +97,11 @@ impl Space {
                 }
             }
             Space::Discrete { n } => out[0] = rng.random_range(0..*n) as f32,
+            Space::Image { .. } => {
+                for value in out.iter_mut() {
+                    *value = f32::from(rng.random::<u8>());
+                }
+            }
         }
     }
 
@@ -106,6 +127,9 @@ impl Space {
                     Err(format!("{a} is not an action of {self}"))
                 }
             }
+            Space::Image { .. } => Err(format!(
+                "{self} is an observation space, not an action space"
+            )),
         }
     }
 }
@@ -114,6 +138,11 @@ impl fmt::Display for Space {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Space::Discrete { n } => write!(f, "Discrete({n})"),
+            Space::Image {
+                channels,
+                height,
+                width,
+            } => write!(f, "Image({channels}x{height}x{width} u8, CHW)"),
             Space::Box {
                 shape, low, high, ..
             } => {

@@ -157,8 +157,13 @@ impl Copy {
         self.episode_return += step.reward;
         self.episode_length += 1;
         self.ended = None;
+        if self.env.reports_own_episodes() {
+            self.ended = self.env.finished_episode();
+        }
         if step.done() {
-            self.ended = Some((self.episode_return, self.episode_length));
+            if !self.env.reports_own_episodes() {
+                self.ended = Some((self.episode_return, self.episode_length));
+            }
             self.episode_return = 0.0;
             self.episode_length = 0;
             self.env.reset(None, &mut self.observation)?;

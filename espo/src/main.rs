@@ -208,6 +208,7 @@ fn train(config: &Config) -> Result<()> {
     let hp = &config.hp;
     let mut vec_env = config.env.make_vec(config.seed)?;
     let spec = vec_env.spec().clone();
+    envs::require_vector_observations(&spec, "espo")?;
     let action_space = ActionSpace::of(&spec)?;
     let (obs_dim, width, nr_envs) = (
         spec.observation_space.flat_dim(),
@@ -548,6 +549,7 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     }
     let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
+    envs::require_vector_observations(&spec, "espo")?;
     let action_space = ActionSpace::of(&spec)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let (agent, normalizer) = make_agent(config, &spec, &action_space, &mut rng)

@@ -195,6 +195,7 @@ fn train(config: &Config) -> Result<()> {
     let hp = &config.hp;
     let mut vec_env = config.env.make_vec(config.seed)?;
     let spec = vec_env.spec().clone();
+    envs::require_vector_observations(&spec, "mpo")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "mpo")?;
     let bounds = action_bounds(&spec.action_space, &spec.id)?;
     let (obs_dim, action_dim, nr_envs) = (
@@ -551,6 +552,7 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     }
     let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
+    envs::require_vector_observations(&spec, "mpo")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "mpo")?;
     let (obs_dim, action_dim) = (
         spec.observation_space.flat_dim(),

@@ -171,7 +171,23 @@ fn make_agent(
         actions.policy_outputs(),
         matches!(actions, ActionSpace::Discrete { .. }),
     );
-    let agent = Agent::new(&config.hp, obs_dim, outputs, discrete, rng)?;
+    let image = match spec.observation_space {
+        Space::Image {
+            channels,
+            height,
+            width,
+        } => {
+            if config.hp.normalize_observations {
+                bail!(
+                    "env `{}` has image observations: the CNN scales pixels by 1/255 itself, drop --normalize-observations",
+                    spec.id
+                );
+            }
+            Some([channels, height, width])
+        }
+        _ => None,
+    };
+    let agent = Agent::new(&config.hp, obs_dim, image, outputs, discrete, rng)?;
     let mut normalizer = config
         .hp
         .normalize_observations
@@ -524,7 +540,16 @@ fn evaluate(
             action_space.to_env(&action, &mut env_action);
             let step = env.step(&env_action, &mut observation, &mut info)?;
             episode_return += step.reward;
-            if step.done() {
+            if env.reports_own_episodes() {
+                // Atari: a training episode per life with clipped rewards; report the whole game's score.
+                if let Some((game_return, _)) = env.finished_episode() {
+                    episode_return = game_return;
+                    break;
+                }
+                if step.done() {
+                    env.reset(None, &mut observation)?;
+                }
+            } else if step.done() {
                 break;
             }
         }

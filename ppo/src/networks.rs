@@ -135,6 +135,170 @@ impl Mlp {
     }
 }
 
+/// A convolution with a bias, `stride` in both directions and no padding.
+pub struct Conv {
+    pub weight: Var,
+    pub bias: Var,
+    stride: usize,
+}
+
+impl Conv {
+    /// Orthogonal kernels (the (out, in x k x k) matrix) times `gain`, zero biases.
+    fn orthogonal(
+        inputs: usize,
+        outputs: usize,
+        kernel: usize,
+        stride: usize,
+        gain: f64,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<Conv> {
+        let weight = orthogonal_matrix(outputs, inputs * kernel * kernel, gain, rng);
+        Ok(Conv {
+            weight: Var::from_tensor(&Tensor::from_vec(
+                weight,
+                (outputs, inputs, kernel, kernel),
+                device,
+            )?)?,
+            bias: Var::from_tensor(&Tensor::zeros(
+                (1, outputs, 1, 1),
+                candle_core::DType::F32,
+                device,
+            )?)?,
+            stride,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, detached: bool) -> Result<Tensor> {
+        let (weight, bias) = (self.weight.as_tensor(), self.bias.as_tensor());
+        let (weight, bias) = if detached {
+            (weight.detach(), bias.detach())
+        } else {
+            (weight.clone(), bias.clone())
+        };
+        Ok(x.conv2d(&weight, 0, self.stride, 1, 1)?
+            .broadcast_add(&bias)?)
+    }
+
+    fn vars(&self) -> [&Var; 2] {
+        [&self.weight, &self.bias]
+    }
+}
+
+/// The Nature-DQN torso (Mnih et al. 2015) for stacked 84x84 frames, then a linear output layer:
+/// pixels / 255 -> 32 8x8 filters stride 4 -> 64 4x4 stride 2 -> 64 3x3 stride 1 -> 512 units, ReLU after
+/// each, as CleanRL's and SB3's Atari PPO use.
+pub struct NatureCnn {
+    pub convs: Vec<Conv>,
+    pub hidden: Linear,
+    pub output: Linear,
+    /// (channels, height, width) of an observation.
+    shape: [usize; 3],
+}
+
+impl NatureCnn {
+    pub fn new(
+        [channels, height, width]: [usize; 3],
+        outputs: usize,
+        output_gain: f64,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<NatureCnn> {
+        let sqrt2 = std::f64::consts::SQRT_2;
+        let out_size = |size: usize| ((size - 8) / 4 + 1 - 4) / 2 + 1 - 2;
+        let flat = 64 * out_size(height) * out_size(width);
+        Ok(NatureCnn {
+            convs: vec![
+                Conv::orthogonal(channels, 32, 8, 4, sqrt2, rng, device)?,
+                Conv::orthogonal(32, 64, 4, 2, sqrt2, rng, device)?,
+                Conv::orthogonal(64, 64, 3, 1, sqrt2, rng, device)?,
+            ],
+            hidden: Linear::orthogonal(flat, 512, sqrt2, rng, device)?,
+            output: Linear::orthogonal(512, outputs, output_gain, rng, device)?,
+            shape: [channels, height, width],
+        })
+    }
+
+    fn run(&self, x: &Tensor, detached: bool) -> Result<Tensor> {
+        let rows = x.dim(0)?;
+        let [c, h, w] = self.shape;
+        let mut y = (x.reshape((rows, c, h, w))? / 255.0)?;
+        for conv in &self.convs {
+            y = conv.forward(&y, detached)?.relu()?;
+        }
+        let y = y.flatten_from(1)?.contiguous()?;
+        let y = if detached {
+            self.hidden.forward_detached(&y)?.relu()?
+        } else {
+            self.hidden.forward(&y)?.relu()?
+        };
+        if detached {
+            self.output.forward_detached(&y)
+        } else {
+            self.output.forward(&y)
+        }
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        let mut vars: Vec<Var> = self.convs.iter().flat_map(|c| c.vars()).cloned().collect();
+        vars.extend(self.hidden.vars().into_iter().cloned());
+        vars.extend(self.output.vars().into_iter().cloned());
+        vars
+    }
+}
+
+/// What maps observations to a network's outputs: an MLP for vectors, the Nature CNN for images.
+pub enum Network {
+    Mlp(Mlp),
+    Cnn(NatureCnn),
+}
+
+impl Network {
+    /// An MLP with `hidden` units, or (for `image` observations of that (channels, height, width)) the CNN.
+    pub fn new(
+        obs_dim: usize,
+        image: Option<[usize; 3]>,
+        hidden: usize,
+        outputs: usize,
+        output_gain: f64,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<Network> {
+        Ok(match image {
+            Some(shape) => Network::Cnn(NatureCnn::new(shape, outputs, output_gain, rng, device)?),
+            None => Network::Mlp(Mlp::new(
+                obs_dim,
+                hidden,
+                outputs,
+                output_gain,
+                rng,
+                device,
+            )?),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Network::Mlp(mlp) => mlp.forward(x),
+            Network::Cnn(cnn) => cnn.run(x, false),
+        }
+    }
+
+    pub fn forward_detached(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Network::Mlp(mlp) => mlp.forward_detached(x),
+            Network::Cnn(cnn) => cnn.run(x, true),
+        }
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        match self {
+            Network::Mlp(mlp) => mlp.vars(),
+            Network::Cnn(cnn) => cnn.vars(),
+        }
+    }
+}
+
 /// The action distribution the policy network parameterises.
 pub enum PolicyHead {
     /// Diagonal Gaussian with a state-independent, learned log standard deviation.
@@ -143,9 +307,9 @@ pub enum PolicyHead {
     Categorical,
 }
 
-/// pi(a | s): an MLP whose outputs are the Gaussian's mean or the categorical logits.
+/// pi(a | s): a network whose outputs are the Gaussian's mean or the categorical logits.
 pub struct Policy {
-    pub net: Mlp,
+    pub net: Network,
     pub head: PolicyHead,
     pub action_dim: usize,
 }
@@ -162,8 +326,10 @@ const HALF_LOG_TWO_PI: f64 = 0.918_938_533_204_672_7;
 
 impl Policy {
     /// A categorical policy over `action_dim` actions if `discrete`, else a Gaussian over `action_dim` dimensions.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         obs_dim: usize,
+        image: Option<[usize; 3]>,
         action_dim: usize,
         discrete: bool,
         hidden: usize,
@@ -172,7 +338,7 @@ impl Policy {
         device: &Device,
     ) -> Result<Policy> {
         // Output gain 0.01: the first actions are near the mean (or uniform), whatever the observation.
-        let net = Mlp::new(obs_dim, hidden, action_dim, 0.01, rng, device)?;
+        let net = Network::new(obs_dim, image, hidden, action_dim, 0.01, rng, device)?;
         let head = if discrete {
             PolicyHead::Categorical
         } else {
@@ -237,20 +403,21 @@ impl Policy {
     }
 }
 
-/// V(s): an MLP with one output.
+/// V(s): a network with one output (with its own torso: RL-X's PPO shares nothing between the two).
 pub struct Critic {
-    pub net: Mlp,
+    pub net: Network,
 }
 
 impl Critic {
     pub fn new(
         obs_dim: usize,
+        image: Option<[usize; 3]>,
         hidden: usize,
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Result<Critic> {
         Ok(Critic {
-            net: Mlp::new(obs_dim, hidden, 1, 1.0, rng, device)?,
+            net: Network::new(obs_dim, image, hidden, 1, 1.0, rng, device)?,
         })
     }
 
@@ -317,7 +484,7 @@ mod tests {
     fn gaussian_log_prob_and_entropy() {
         let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let policy = Policy::new(2, 1, false, 4, 0.5, &mut rng, &device).unwrap();
+        let policy = Policy::new(2, None, 1, false, 4, 0.5, &mut rng, &device).unwrap();
         let obs = batch(&[0.3, -0.2], 2, &device).unwrap();
         let mean = policy.outputs(&obs).unwrap()[0] as f64;
         let action = mean + 0.5; // one standard deviation away
@@ -339,7 +506,7 @@ mod tests {
     fn categorical_log_probs_sum_to_one() {
         let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let policy = Policy::new(3, 4, true, 8, 1.0, &mut rng, &device).unwrap();
+        let policy = Policy::new(3, None, 4, true, 8, 1.0, &mut rng, &device).unwrap();
         let obs = batch(&[0.1, 0.2, -0.3], 3, &device).unwrap();
         let mut total = 0.0;
         for a in 0..4 {

@@ -42,10 +42,12 @@ pub struct UpdateMetrics {
 }
 
 impl Agent {
-    /// `discrete`: a categorical policy over `action_dim` actions; otherwise a Gaussian.
+    /// `discrete`: a categorical policy over `action_dim` actions; otherwise a Gaussian. `image`: the
+    /// (channels, height, width) of image observations, which get the Nature CNN instead of the MLP.
     pub fn new(
         hp: &Hyperparameters,
         obs_dim: usize,
+        image: Option<[usize; 3]>,
         action_dim: usize,
         discrete: bool,
         rng: &mut ChaCha8Rng,
@@ -53,9 +55,9 @@ impl Agent {
         let device = Device::Cpu;
         let hidden = hp.nr_hidden_units as usize;
         let policy = Policy::new(
-            obs_dim, action_dim, discrete, hidden, hp.std_dev, rng, &device,
+            obs_dim, image, action_dim, discrete, hidden, hp.std_dev, rng, &device,
         )?;
-        let critic = Critic::new(obs_dim, hidden, rng, &device)?;
+        let critic = Critic::new(obs_dim, image, hidden, rng, &device)?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critic.vars(), hp.learning_rate),

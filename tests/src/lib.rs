@@ -28,6 +28,10 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
         build
             .current_dir(workspace_root())
             .args(["build", "--quiet", "--workspace", "--bins"]);
+        // The same features as the test build, so the binaries are not rebuilt without them.
+        if cfg!(feature = "atari") {
+            build.args(["--features", "envs/atari,ppo/atari"]);
+        }
         if release {
             build.arg("--release");
         }

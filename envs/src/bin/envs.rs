@@ -74,10 +74,11 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::List => {
-            println!("{:<28} {:<26} family", "id", "short name");
+            println!("{:<30} {:<30} family", "id", "short name");
             for r in envs::registered() {
-                println!("{:<28} {:<26} {}", r.id, r.short_name, r.family);
+                println!("{:<30} {:<30} {}", r.id, r.short_name, r.family);
             }
+            print_atari_games();
             Ok(())
         }
         Command::Info { name } => {
@@ -249,4 +250,16 @@ fn bench(args: &envs::EnvArgs, steps: u64, seed: u64) -> Result<()> {
     });
     println!("{result}");
     Ok(())
+}
+
+#[cfg(feature = "atari")]
+fn print_atari_games() {
+    for id in envs::atari::available_games() {
+        println!("{id:<30} {id:<30} atari");
+    }
+}
+
+#[cfg(not(feature = "atari"))]
+fn print_atari_games() {
+    println!("ALE/<Game>-v5                  (build with --features atari)  atari");
 }

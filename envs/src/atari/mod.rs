@@ -1,0 +1,416 @@
+//! Atari 2600 games on the Arcade Learning Environment (ALE 0.12.1, compiled from source with the `atari`
+//! feature), with the standard preprocessing of Gymnasium's Atari wrappers, EnvPool and CleanRL:
+//! - `ALE/<Game>-v5` semantics underneath: sticky actions (the previous action repeats with probability
+//!   0.25, ALE's own seeded generator), the minimal action set, 108 000 frames at most per game;
+//! - noop reset: 1-30 NOOP frames after each game's reset; fire reset for games whose action 1 is FIRE;
+//! - frame skip 4: each step repeats the action for 4 frames and sums their reward; the observed frame is the
+//!   pixel-wise max of the last two (Atari sprites flicker);
+//! - 84x84 grayscale (ALE's luminance, then an area-average resize) and a stack of the last 4 frames;
+//! - episodic life: losing a life ends the training episode (`terminated`) without resetting the game;
+//! - rewards clipped to their sign for training, while the episodes reported to [`crate::VecEnv`] are whole
+//!   games with their unclipped score (see [`Env::finished_episode`]).
+//!
+//! Observations are [`Space::Image`]: 4 x 84 x 84, channel-major (CHW, the oldest frame first), each value
+//! a pixel intensity 0-255 (a `u8` carried in the `f32` buffer every env writes).
+
+mod ale;
+
+pub use ale::Emulator;
+
+use crate::env::{Env, EnvSpec, Step};
+use crate::spaces::Space;
+use anyhow::{bail, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::PathBuf;
+
+pub const FRAME_SKIP: usize = 4;
+pub const FRAME_STACK: usize = 4;
+pub const SIZE: usize = 84;
+pub const NOOP_MAX: u32 = 30;
+pub const STICKY_ACTION_PROBABILITY: f32 = 0.25;
+pub const MAX_FRAMES_PER_GAME: i32 = 108_000;
+
+const NOOP: i32 = 0;
+const FIRE: i32 = 1;
+
+/// The folder holding the ROMs: `$RLX_ALE_ROMS`, else `third_party/ale/roms` (where `scripts/setup` puts
+/// the ones the `ale-py` sdist ships).
+pub fn roms_dir() -> PathBuf {
+    match std::env::var_os("RLX_ALE_ROMS") {
+        Some(dir) => PathBuf::from(dir),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../third_party/ale/roms"),
+    }
+}
+
+/// The games whose ROMs are present, as `ALE/<Game>-v5` ids, sorted.
+pub fn available_games() -> Vec<String> {
+    let mut games: Vec<String> = std::fs::read_dir(roms_dir())
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.strip_suffix(".bin")
+                .map(|rom| format!("ALE/{}-v5", camel_case(rom)))
+        })
+        .collect();
+    games.sort();
+    games
+}
+
+/// `space_invaders` -> `SpaceInvaders`, as ale-py names its envs.
+fn camel_case(rom: &str) -> String {
+    rom.split('_')
+        .map(|part| {
+            let mut chars = part.chars();
+            chars
+                .next()
+                .map(|c| c.to_ascii_uppercase().to_string() + chars.as_str())
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// `SpaceInvaders` -> `space_invaders`.
+fn snake_case(game: &str) -> String {
+    let mut rom = String::new();
+    for (i, c) in game.chars().enumerate() {
+        if c.is_ascii_uppercase() && i > 0 {
+            rom.push('_');
+        }
+        rom.push(c.to_ascii_lowercase());
+    }
+    rom
+}
+
+/// Makes `ALE/<Game>-v5`.
+pub fn make(id: &str) -> Result<Box<dyn Env>> {
+    let Some(game) = id
+        .strip_prefix("ALE/")
+        .and_then(|rest| rest.strip_suffix("-v5"))
+    else {
+        bail!("Atari env ids are ALE/<Game>-v5 (e.g. ALE/Pong-v5), got `{id}`");
+    };
+    let rom = roms_dir().join(format!("{}.bin", snake_case(game)));
+    if !rom.is_file() {
+        let games = available_games();
+        if games.is_empty() {
+            bail!(
+                "no Atari ROMs in {}: run scripts/setup (it fetches the ROMs ale-py ships)",
+                roms_dir().display()
+            );
+        }
+        bail!(
+            "unknown Atari game `{game}` (no {}); available: {}",
+            rom.display(),
+            games.join(", ")
+        );
+    }
+    Ok(Box::new(AtariEnv::new(id, rom)?))
+}
+
+/// Area-average resize weights along one axis: for each output pixel, (source pixel, weight) pairs whose
+/// weights sum to 1 (OpenCV's INTER_AREA for shrinking).
+fn area_weights(source: usize, target: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = source as f64 / target as f64;
+    (0..target)
+        .map(|o| {
+            let (start, end) = (o as f64 * scale, (o + 1) as f64 * scale);
+            let mut weights = Vec::new();
+            let mut s = start.floor() as usize;
+            while (s as f64) < end && s < source {
+                let overlap = (end.min(s as f64 + 1.0) - start.max(s as f64)).max(0.0);
+                if overlap > 0.0 {
+                    weights.push((s, (overlap / scale) as f32));
+                }
+                s += 1;
+            }
+            weights
+        })
+        .collect()
+}
+
+/// Shrinks grayscale frames to 84x84 by area averaging.
+struct Resizer {
+    rows: Vec<Vec<(usize, f32)>>,
+    columns: Vec<Vec<(usize, f32)>>,
+    width: usize,
+    row_buffer: Vec<f32>,
+}
+
+impl Resizer {
+    fn new(height: usize, width: usize) -> Resizer {
+        Resizer {
+            rows: area_weights(height, SIZE),
+            columns: area_weights(width, SIZE),
+            width,
+            row_buffer: vec![0.0; width],
+        }
+    }
+
+    fn resize(&mut self, frame: &[u8], out: &mut [f32]) {
+        for (o_row, row_weights) in self.rows.iter().enumerate() {
+            self.row_buffer.fill(0.0);
+            for &(r, w) in row_weights {
+                let source = &frame[r * self.width..(r + 1) * self.width];
+                for (acc, &p) in self.row_buffer.iter_mut().zip(source) {
+                    *acc += w * f32::from(p);
+                }
+            }
+            let target = &mut out[o_row * SIZE..(o_row + 1) * SIZE];
+            for (value, column_weights) in target.iter_mut().zip(&self.columns) {
+                let sum: f32 = column_weights
+                    .iter()
+                    .map(|&(c, w)| w * self.row_buffer[c])
+                    .sum();
+                *value = sum.round().clamp(0.0, 255.0);
+            }
+        }
+    }
+}
+
+/// An Atari game with the preprocessing of the module docs.
+pub struct AtariEnv {
+    spec: EnvSpec,
+    rom: PathBuf,
+    emulator: Emulator,
+    rng: ChaCha8Rng,
+    fire_reset: bool,
+    /// The last two raw grayscale frames of the current step.
+    last_frame: Vec<u8>,
+    previous_frame: Vec<u8>,
+    pooled: Vec<u8>,
+    resizer: Resizer,
+    /// The last [`FRAME_STACK`] processed frames, oldest first.
+    stack: Vec<f32>,
+    lives: i32,
+    /// The game must be reset (it ended, or never started); otherwise a reset only continues after a lost life.
+    game_needs_reset: bool,
+    game_score: f64,
+    game_steps: usize,
+    finished: Option<(f64, usize)>,
+}
+
+impl AtariEnv {
+    pub fn new(id: &str, rom: PathBuf) -> Result<AtariEnv> {
+        let emulator = Emulator::new(&rom, 0, STICKY_ACTION_PROBABILITY, MAX_FRAMES_PER_GAME)?;
+        let actions = emulator.minimal_actions();
+        let fire_reset = actions.len() >= 3 && actions[1] == FIRE;
+        let (height, width) = emulator.screen_size();
+        let spec = EnvSpec {
+            id: id.to_string(),
+            observation_space: Space::Image {
+                channels: FRAME_STACK,
+                height: SIZE,
+                width: SIZE,
+            },
+            action_space: Space::Discrete { n: actions.len() },
+            max_episode_steps: None,
+            reward_threshold: None,
+            info_names: vec!["lives".into()],
+        };
+        Ok(AtariEnv {
+            spec,
+            rom,
+            emulator,
+            rng: ChaCha8Rng::from_os_rng(),
+            fire_reset,
+            last_frame: vec![0; height * width],
+            previous_frame: vec![0; height * width],
+            pooled: vec![0; height * width],
+            resizer: Resizer::new(height, width),
+            stack: vec![0.0; FRAME_STACK * SIZE * SIZE],
+            lives: 0,
+            game_needs_reset: true,
+            game_score: 0.0,
+            game_steps: 0,
+            finished: None,
+        })
+    }
+
+    /// One frame: its reward; with `keep`, its screen becomes the last frame (the one before it the previous).
+    fn frame(&mut self, action: i32, keep: bool) -> f64 {
+        let reward = f64::from(self.emulator.act(action));
+        if keep {
+            std::mem::swap(&mut self.last_frame, &mut self.previous_frame);
+            self.emulator.grayscale(&mut self.last_frame);
+        }
+        self.game_score += reward;
+        reward
+    }
+
+    /// [`FRAME_SKIP`] frames of `action` (fewer if the game ends): the summed reward. Only the last two
+    /// frames' screens are read (the pooled pair); a game that ends early keeps its final screen.
+    fn skip_step(&mut self, action: i32) -> f64 {
+        let mut reward = 0.0;
+        for i in 0..FRAME_SKIP {
+            reward += self.frame(action, i + 2 >= FRAME_SKIP);
+            if self.game_ended() {
+                if i + 2 < FRAME_SKIP {
+                    self.emulator.grayscale(&mut self.last_frame);
+                    self.previous_frame.copy_from_slice(&self.last_frame);
+                }
+                break;
+            }
+        }
+        self.game_steps += 1;
+        reward
+    }
+
+    /// Max-pools the last two frames, resizes, and pushes the result onto the stack.
+    fn push_frame(&mut self) {
+        for ((p, &a), &b) in self
+            .pooled
+            .iter_mut()
+            .zip(&self.last_frame)
+            .zip(&self.previous_frame)
+        {
+            *p = a.max(b);
+        }
+        let frame = SIZE * SIZE;
+        self.stack.copy_within(frame.., 0);
+        let newest = self.stack.len() - frame;
+        self.resizer.resize(&self.pooled, &mut self.stack[newest..]);
+    }
+
+    fn game_ended(&self) -> bool {
+        self.emulator.game_over() || self.emulator.truncated()
+    }
+
+    /// A new game: reset, then 1-30 NOOP frames (restarting if the game ends during them).
+    fn new_game(&mut self) {
+        loop {
+            self.emulator.reset();
+            self.game_score = 0.0;
+            self.game_steps = 0;
+            let noops = self.rng.random_range(1..=NOOP_MAX);
+            for _ in 0..noops {
+                self.frame(NOOP, false);
+                if self.game_ended() {
+                    break;
+                }
+            }
+            self.emulator.grayscale(&mut self.last_frame);
+            if !self.game_ended() {
+                break;
+            }
+        }
+        self.previous_frame.copy_from_slice(&self.last_frame);
+    }
+}
+
+impl Env for AtariEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
+        if let Some(seed) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(seed);
+            // ale-py reloads the ROM to reseed ALE; so do we.
+            let ale_seed = self.rng.random::<i32>() & i32::MAX;
+            self.emulator = Emulator::new(
+                &self.rom,
+                ale_seed,
+                STICKY_ACTION_PROBABILITY,
+                MAX_FRAMES_PER_GAME,
+            )?;
+            self.game_needs_reset = true;
+        }
+        if self.game_needs_reset {
+            self.new_game();
+            self.game_needs_reset = false;
+        } else {
+            // After a lost life: one NOOP step continues the same game.
+            self.skip_step(NOOP);
+        }
+        if self.fire_reset && !self.game_ended() {
+            self.skip_step(FIRE);
+            if !self.game_ended() {
+                self.skip_step(2);
+            }
+        }
+        if self.game_ended() {
+            // The reset steps themselves ended the game (rare): start over.
+            self.game_needs_reset = true;
+            return self.reset(None, observation);
+        }
+        self.lives = self.emulator.lives();
+        self.push_frame();
+        let frame = SIZE * SIZE;
+        let newest = self.stack.len() - frame;
+        for i in 0..FRAME_STACK - 1 {
+            self.stack.copy_within(newest.., i * frame);
+        }
+        observation.copy_from_slice(&self.stack);
+        Ok(())
+    }
+
+    fn step(&mut self, action: &[f32], observation: &mut [f32], info: &mut [f64]) -> Result<Step> {
+        let ale_action = self.emulator.minimal_actions()[action[0] as usize];
+        let reward = self.skip_step(ale_action);
+        self.push_frame();
+        observation.copy_from_slice(&self.stack);
+        let lives = self.emulator.lives();
+        let game_over = self.emulator.game_over();
+        let truncated = self.emulator.truncated() && !game_over;
+        let life_lost = lives < self.lives && lives > 0;
+        self.lives = lives;
+        info[0] = f64::from(lives);
+        self.finished = None;
+        if game_over || truncated {
+            self.finished = Some((self.game_score, self.game_steps));
+            self.game_needs_reset = true;
+        }
+        // The sign of the reward (f64::signum would make 0 into 1).
+        let clipped = if reward > 0.0 {
+            1.0
+        } else if reward < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
+        Ok(Step {
+            reward: clipped,
+            terminated: game_over || life_lost,
+            truncated,
+        })
+    }
+
+    fn finished_episode(&mut self) -> Option<(f64, usize)> {
+        self.finished.take()
+    }
+
+    fn reports_own_episodes(&self) -> bool {
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn area_weights_cover_each_output_pixel_once() {
+        for (source, target) in [(210, 84), (160, 84), (84, 84)] {
+            let weights = area_weights(source, target);
+            assert_eq!(weights.len(), target);
+            for w in &weights {
+                let sum: f32 = w.iter().map(|&(_, w)| w).sum();
+                assert!((sum - 1.0).abs() < 1e-5, "{source}->{target}: {sum}");
+            }
+            let used: f32 = weights.iter().flatten().map(|&(_, w)| w).sum();
+            assert!((used - target as f32).abs() < 1e-3);
+        }
+        // 210 -> 84 is 2.5 rows per output row: the first takes rows 0, 1 and half of 2.
+        assert_eq!(area_weights(210, 84)[0], vec![(0, 0.4), (1, 0.4), (2, 0.2)]);
+    }
+
+    #[test]
+    fn names_map_to_rom_files_and_back() {
+        assert_eq!(snake_case("SpaceInvaders"), "space_invaders");
+        assert_eq!(snake_case("Pong"), "pong");
+        assert_eq!(camel_case("montezuma_revenge"), "MontezumaRevenge");
+    }
+}
