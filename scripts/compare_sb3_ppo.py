@@ -7,6 +7,7 @@ Usage: .venv-bench/bin/python scripts/compare_sb3_ppo.py ENV SEED TOTAL_STEPS OU
 
 import csv
 import math
+import os
 import sys
 
 import torch
@@ -14,7 +15,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
-NR_ENVS, NR_STEPS, MINIBATCH, HIDDEN = 24, 2048, 1536, 64
+NR_ENVS, NR_STEPS, MINIBATCH, HIDDEN, EPOCHS = 24, 2048, 1536, 64, 10
+if os.environ.get("RLX_SB3_PPO_SMALL") == "1":  # scripts/reproduce's plumbing check (RLX_REPRODUCE_SCALE)
+    NR_ENVS, NR_STEPS, MINIBATCH, EPOCHS = 4, 256, 256, 2
 
 
 class IterationReturns(BaseCallback):
@@ -38,7 +41,7 @@ def main():
     env_id, seed, total, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     torch.set_num_threads(1)
     env = make_vec_env(env_id, n_envs=NR_ENVS, seed=seed)
-    model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=NR_STEPS, batch_size=MINIBATCH, n_epochs=10,
+    model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=NR_STEPS, batch_size=MINIBATCH, n_epochs=EPOCHS,
                 gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
                 policy_kwargs=dict(net_arch=dict(pi=[HIDDEN, HIDDEN], vf=[HIDDEN, HIDDEN]),
                                    log_std_init=math.log(0.3)),

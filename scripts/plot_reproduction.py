@@ -1,0 +1,190 @@
+#!/usr/bin/env python3
+"""The figures and REPRODUCTION-<budget>.md of scripts/reproduce, from its run folder.
+
+Reads DIR/<name>.csv (columns `step`, `rollout/episode_return`: the mean return of the training episodes that
+ended in each log interval, the same statistic for rlx-rs and SB3) and DIR/<name>.seconds (wall time).
+Writes DIR/reward_curves.png (mean and standard-deviation band over seeds), DIR/relative_speed.png (steps/s
+normalised by SB3 on CPU, with the seeds' standard deviation), DIR/beyond_the_paper.png, and
+reproduction/REPRODUCTION-<budget>.md with the tables behind each figure, the machine and the versions.
+Usage: plot_reproduction.py DIR BUDGET SEEDS SAC_STEPS PPO_STEPS OFF_STEPS ON_STEPS
+"""
+
+import csv
+import glob
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def read_curve(path):
+    steps, returns, last = [], [], math.nan
+    with open(path) as file:
+        for row in csv.DictReader(file):
+            value = row.get("rollout/episode_return", "")
+            last = float(value) if value not in ("", None) else last  # no episode ended: keep the last mean
+            steps.append(int(float(row["step"])))
+            returns.append(last)
+    return steps, returns
+
+
+def curves(folder, prefix):
+    """The runs DIR/<prefix>-<seed>.csv, cut to the shortest, as (steps, per-seed returns)."""
+    runs = [read_curve(p) for p in sorted(glob.glob(os.path.join(folder, f"{prefix}-*.csv")))]
+    if not runs:
+        return None
+    length = min(len(s) for s, _ in runs)
+    return runs[0][0][:length], [r[:length] for _, r in runs]
+
+
+def band(axis, steps, runs, label, colour):
+    columns = list(zip(*runs))
+    mean = [statistics.fmean(c) if not any(math.isnan(v) for v in c) else math.nan for c in columns]
+    std = [statistics.pstdev(c) if not any(math.isnan(v) for v in c) else math.nan for c in columns]
+    axis.plot(steps, mean, color=colour, label=f"{label} ({len(runs)} seeds)")
+    axis.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                      color=colour, alpha=0.2)
+
+
+def final_returns(runs, steps):
+    """Per seed: the mean of its rows in the last 10% of the steps."""
+    cutoff = 0.9 * steps[-1]
+    finals = []
+    for run in runs:
+        tail = [r for s, r in zip(steps, run) if s > cutoff and not math.isnan(r)]
+        finals.append(statistics.fmean(tail) if tail else math.nan)
+    return finals
+
+
+def speeds(folder, pattern, steps):
+    """Steps/s of each run matching DIR/<pattern>.seconds."""
+    values = []
+    for path in sorted(glob.glob(os.path.join(folder, f"{pattern}.seconds"))):
+        with open(path) as file:
+            values.append(steps / float(file.read()))
+    return values
+
+
+def command_output(command):
+    try:
+        return subprocess.run(command, capture_output=True, text=True, check=False).stdout.strip()
+    except OSError:
+        return "unknown"
+
+
+def main():
+    folder, budget = sys.argv[1], sys.argv[2]
+    seeds, sac_steps, ppo_steps, off_steps, on_steps = (int(a) for a in sys.argv[3:8])
+    colours = {"rlx": "tab:orange", "sb3": "tab:blue"}
+    report = [f"# Reproduction of the paper's results: `scripts/reproduce --budget {budget}`", ""]
+
+    # 1. Reward parity.
+    figure, axes = plt.subplots(1, 2, figsize=(12, 4))
+    table = ["| task | implementation | seeds | final return, mean +- std | seed range |", "|---|---|---|---|---|"]
+    for axis, (algo, env, title) in zip(axes, [("sac", "Humanoid-v4", "SAC"), ("ppo", "Walker2d-v4", "PPO")]):
+        for impl, label in [("sb3", "SB3"), ("rlx", "rlx-rs")]:
+            found = curves(folder, f"{algo}-{impl}-{env}")
+            if found is None:
+                continue
+            steps, runs = found
+            band(axis, steps, runs, label, colours[impl])
+            finals = final_returns(runs, steps)
+            table.append(f"| {title} {env} | {label} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
+                         f"{statistics.pstdev(finals):.0f} | {min(finals):.0f} .. {max(finals):.0f} |")
+        axis.set_title(f"{title} on {env}")
+        axis.set_xlabel("env steps")
+        axis.set_ylabel("training episode return")
+        axis.grid(alpha=0.3)
+        axis.legend()
+    figure.tight_layout()
+    figure.savefig(os.path.join(folder, "reward_curves.png"), dpi=100)
+    report += ["## Reward parity", "", "![reward curves](" + folder + "/reward_curves.png)", "",
+               f"SAC on Humanoid-v4 ({sac_steps} steps) and PPO on Walker2d-v4 ({ppo_steps} steps), the paper's "
+               "hyperparameter table, mean and standard deviation over seeds. Final return: the mean of each "
+               "run's log rows in its last 10% of steps.", ""] + table + [""]
+
+    # 2. Relative speed, normalised by SB3 on CPU.
+    speed_source = "speed-" if glob.glob(os.path.join(folder, "speed-*.seconds")) else ""
+    rows = ["| algorithm (task, steps) | SB3 steps/s | rlx-rs steps/s | rlx-rs / SB3 |", "|---|---|---|---|"]
+    bars = []
+    for algo, env, steps in [("sac", "Humanoid-v4", sac_steps), ("ppo", "Walker2d-v4", ppo_steps)]:
+        if speed_source:
+            steps = 50000 if algo == "sac" else 500000
+            sb3, rlx = speeds(folder, f"speed-{algo}-sb3-*", steps), speeds(folder, f"speed-{algo}-rlx-*", steps)
+        else:
+            sb3, rlx = speeds(folder, f"{algo}-sb3-{env}-*", steps), speeds(folder, f"{algo}-rlx-{env}-*", steps)
+        if not sb3 or not rlx:
+            continue
+        base = statistics.fmean(sb3)
+        ratios = [r / base for r in rlx]
+        bars.append((f"{algo.upper()}\n{env}", statistics.fmean(ratios), statistics.pstdev(ratios)))
+        rows.append(f"| {algo.upper()} ({env}, {steps}) | {base:.0f} | {statistics.fmean(rlx):.0f} | "
+                    f"**{statistics.fmean(ratios):.2f}x** |")
+    figure, axis = plt.subplots(figsize=(6, 4))
+    positions = range(len(bars))
+    axis.bar([p - 0.2 for p in positions], [1.0] * len(bars), width=0.4, color=colours["sb3"], label="SB3 (CPU)")
+    axis.bar([p + 0.2 for p in positions], [b[1] for b in bars], yerr=[b[2] for b in bars], width=0.4,
+             color=colours["rlx"], label="rlx-rs (CPU)")
+    axis.set_xticks(list(positions), [b[0] for b in bars])
+    axis.set_ylabel("steps/s relative to SB3 on CPU")
+    axis.legend()
+    axis.grid(axis="y", alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(os.path.join(folder, "relative_speed.png"), dpi=100)
+    how = ("separate runs of 50k SAC and 500k PPO steps, as the paper measures" if speed_source else
+           "the reward runs above: total steps over wall time, start-up and SAC's learning_starts included")
+    report += ["## Relative speed", "", "![relative speed](" + folder + "/relative_speed.png)", "",
+               f"Steps/s from {how}; one run per core, each single-threaded.", ""] + rows + [""]
+
+    # 3. Beyond the paper: every rlx-rs algorithm on Hopper-v5.
+    figure, axis = plt.subplots(figsize=(7, 4))
+    rows = ["| algorithm | steps | seeds | final return, mean +- std |", "|---|---|---|---|"]
+    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
+    for algo, colour in zip(["sac", "tqc", "redq", "droq", "aqe", "mpo", "ppo", "espo"], palette):
+        found = curves(folder, f"beyond-{algo}-Hopper-v5")
+        if found is None:
+            continue
+        steps, runs = found
+        budget_steps = on_steps if algo in ("ppo", "espo") else off_steps
+        # On-policy runs take 10x the steps: plot them against the fraction of their budget.
+        scaled = [s * off_steps / budget_steps for s in steps]
+        band(axis, scaled, runs, f"{algo} ({budget_steps} steps)", colour)
+        finals = final_returns(runs, steps)
+        rows.append(f"| {algo} | {budget_steps} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
+                    f"{statistics.pstdev(finals):.0f} |")
+    axis.set_title("Hopper-v5, every rlx-rs algorithm (on-policy x-axis scaled to its budget)")
+    axis.set_xlabel("off-policy env steps")
+    axis.set_ylabel("training episode return")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(os.path.join(folder, "beyond_the_paper.png"), dpi=100)
+    report += ["## Beyond the paper", "", "![beyond the paper](" + folder + "/beyond_the_paper.png)", "",
+               "RL-X's defaults at 64 hidden units; PPO and ESPO with the paper's PPO configuration.", ""] + rows + [""]
+
+    # The machine, versions and commands.
+    cpu = command_output(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"]) or platform.processor()
+    versions = command_output([sys.executable, "-m", "pip", "freeze"]).splitlines()
+    wanted = ("stable-baselines3", "torch", "gymnasium", "mujoco", "numpy")
+    report += ["## Machine, versions, commands", "",
+               f"- CPU: {cpu.strip()} ({os.cpu_count()} cores); {platform.platform()}",
+               f"- {command_output(['rustc', '--version'])}; Python {platform.python_version()}; "
+               + ", ".join(v for v in versions if v.lower().replace("_", "-").startswith(wanted)),
+               f"- `scripts/reproduce --budget {budget}` ({seeds} seeds); rlx-rs runs are `target/release/<algo> "
+               "--nr-hidden-units 64 --threads 1 ...` (the exact flags are in scripts/reproduce), SB3's are "
+               "scripts/compare_sb3_sac.py and scripts/compare_sb3_ppo.py.", ""]
+    os.makedirs("reproduction", exist_ok=True)
+    with open(os.path.join("reproduction", f"REPRODUCTION-{budget}.md"), "w") as file:
+        file.write("\n".join(report))
+    print("\n".join(report))
+
+
+if __name__ == "__main__":
+    main()
