@@ -5,7 +5,7 @@ Reads DIR/<name>.csv (columns `step`, `rollout/episode_return`: the mean return 
 ended in each log interval, the same statistic for rlx-rs and SB3) and DIR/<name>.seconds (wall time).
 Writes DIR/reward_curves.png (mean and standard-deviation band over seeds), DIR/relative_speed.png (steps/s
 normalised by SB3 on CPU, with the seeds' standard deviation), DIR/beyond_the_paper.png, and
-reproduction/REPRODUCTION-<budget>.md with the tables behind each figure, the machine and the versions.
+reproduction/REPRODUCTION-<folder name>.md with the tables behind each figure, the machine and the versions.
 Usage: plot_reproduction.py DIR BUDGET SEEDS SAC_STEPS PPO_STEPS OFF_STEPS ON_STEPS
 """
 
@@ -181,7 +181,9 @@ def main():
                "--nr-hidden-units 64 --threads 1 ...` (the exact flags are in scripts/reproduce), SB3's are "
                "scripts/compare_sb3_sac.py and scripts/compare_sb3_ppo.py.", ""]
     os.makedirs("reproduction", exist_ok=True)
-    with open(os.path.join("reproduction", f"REPRODUCTION-{budget}.md"), "w") as file:
+    # Named after the run folder: reproduction/REPRODUCTION-small.md for reproduction/small.
+    name = os.path.basename(os.path.normpath(folder))
+    with open(os.path.join("reproduction", f"REPRODUCTION-{name}.md"), "w") as file:
         file.write("\n".join(report))
     print("\n".join(report))
 
