@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """One SB3 SAC (or sb3-contrib TQC) training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
 
-Writes a CSV with a row every LOG_EVERY env steps: `step` and `rollout/episode_return`, the mean return of the
-training episodes that ended since the previous row (empty when none did), the same statistic rlx-rs logs.
+Writes a CSV with a row every LOG_EVERY env steps: `step`, `rollout/episode_return`, the mean return of the
+training episodes that ended since the previous row (empty when none did), and
+`rollout/episode_return_last_100`, SB3's 100-episode running mean: the same statistics rlx-rs logs.
 TQC (ALGO tqc) uses RL-X's defaults: 2 critics x 25 quantiles, 2 dropped per net.
 Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc]
 """
@@ -27,7 +28,10 @@ class IntervalReturns(BaseCallback):
                 self.returns.append(info["episode"]["r"])
         if self.num_timesteps % self.log_every == 0:
             mean = sum(self.returns) / len(self.returns) if self.returns else ""
-            self.writer.writerow([self.num_timesteps, mean])
+            # SB3's own rollout/ep_rew_mean: the last 100 episodes (its Monitor buffer).
+            recent = [e["r"] for e in self.model.ep_info_buffer]
+            last_100 = sum(recent) / len(recent) if recent else ""
+            self.writer.writerow([self.num_timesteps, mean, last_100])
             self.returns = []
         return True
 
@@ -49,7 +53,7 @@ def main():
         model = SAC("MlpPolicy", gym.make(env_id), policy_kwargs=dict(net_arch=[hidden, hidden]), **kwargs)
     with open(out, "w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["step", "rollout/episode_return"])
+        writer.writerow(["step", "rollout/episode_return", "rollout/episode_return_last_100"])
         model.learn(total_timesteps=total, callback=IntervalReturns(log_every, writer))
 
 

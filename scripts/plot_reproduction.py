@@ -2,7 +2,8 @@
 """The figures and REPRODUCTION-<budget>.md of scripts/reproduce, from its run folder.
 
 Reads DIR/<name>.csv (columns `step`, `rollout/episode_return`: the mean return of the training episodes that
-ended in each log interval, the same statistic for rlx-rs and SB3) and DIR/<name>.seconds (wall time).
+ended in each log interval, and for SAC `rollout/episode_return_last_100`, the 100-episode running mean; the
+same statistics for rlx-rs and SB3) and DIR/<name>.seconds (wall time).
 Writes DIR/reward_curves.png (mean and standard-deviation band over seeds), DIR/relative_speed.png (steps/s
 normalised by SB3 on CPU, with the seeds' standard deviation), DIR/beyond_the_paper.png, and
 reproduction/REPRODUCTION-<folder name>.md with the tables behind each figure, the machine and the versions.
@@ -24,20 +25,20 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def read_curve(path):
+def read_curve(path, column="rollout/episode_return"):
     steps, returns, last = [], [], math.nan
     with open(path) as file:
         for row in csv.DictReader(file):
-            value = row.get("rollout/episode_return", "")
+            value = row.get(column, "")
             last = float(value) if value not in ("", None) else last  # no episode ended: keep the last mean
             steps.append(int(float(row["step"])))
             returns.append(last)
     return steps, returns
 
 
-def curves(folder, prefix):
+def curves(folder, prefix, column="rollout/episode_return"):
     """The runs DIR/<prefix>-<seed>.csv, cut to the shortest, as (steps, per-seed returns)."""
-    runs = [read_curve(p) for p in sorted(glob.glob(os.path.join(folder, f"{prefix}-*.csv")))]
+    runs = [read_curve(p, column) for p in sorted(glob.glob(os.path.join(folder, f"{prefix}-*.csv")))]
     if not runs:
         return None
     length = min(len(s) for s, _ in runs)
@@ -89,8 +90,10 @@ def main():
     figure, axes = plt.subplots(1, 2, figsize=(12, 4))
     table = ["| task | implementation | seeds | final return, mean +- std | seed range |", "|---|---|---|---|---|"]
     for axis, (algo, env, title) in zip(axes, [("sac", "Humanoid-v4", "SAC"), ("ppo", "Walker2d-v4", "PPO")]):
+        # SAC as the paper plots it: SB3's 100-episode running mean (rlx-rs logs the same statistic).
+        column = "rollout/episode_return_last_100" if algo == "sac" else "rollout/episode_return"
         for impl, label in [("sb3", "SB3"), ("rlx", "rlx-rs")]:
-            found = curves(folder, f"{algo}-{impl}-{env}")
+            found = curves(folder, f"{algo}-{impl}-{env}", column)
             if found is None:
                 continue
             steps, runs = found
@@ -107,8 +110,10 @@ def main():
     figure.savefig(os.path.join(folder, "reward_curves.png"), dpi=100)
     report += ["## Reward parity", "", "![reward curves](" + folder + "/reward_curves.png)", "",
                f"SAC on Humanoid-v4 ({sac_steps} steps) and PPO on Walker2d-v4 ({ppo_steps} steps), the paper's "
-               "hyperparameter table, mean and standard deviation over seeds. Final return: the mean of each "
-               "run's log rows in its last 10% of steps.", ""] + table + [""]
+               "hyperparameter table, mean and standard deviation over seeds. SAC's curves are the 100-episode "
+               "running mean (SB3's `ep_rew_mean`, as the paper plots SAC), PPO's the mean of the episodes that "
+               "ended in each iteration. Final return: the mean of each run's log rows in its last 10% of "
+               "steps.", ""] + table + [""]
 
     # 2. Relative speed, normalised by SB3 on CPU.
     speed_source = "speed-" if glob.glob(os.path.join(folder, "speed-*.seconds")) else ""

@@ -80,6 +80,11 @@ fn run_folder_holds_config_and_progress_csv() {
     assert_eq!(cell(2, "eval/episode_return"), "-120");
     assert_eq!(cell(3, "loss/q_loss"), "0.25");
     assert_eq!(cell(3, "steps/nr_episodes"), "1");
+    // The 100-episode running mean (SB3's ep_rew_mean) is written at every row once an episode ended,
+    // also at rows where none ended.
+    assert_eq!(cell(1, "rollout/episode_return_last_100"), "-150.5");
+    assert_eq!(cell(3, "rollout/episode_return_last_100"), "-150.5");
+    assert_eq!(cell(3, "rollout/episode_return"), "");
     assert!(
         lines.iter().all(|l| l.split(',').count() == header.len()),
         "{csv}"
@@ -129,8 +134,10 @@ fn tensorboard_reads_back_every_scalar() {
     assert_eq!(at("eval/episode_return", 2000), Some(-120.0));
     assert_eq!(at("steps/nr_env_steps", 3000), Some(3000.0));
     assert!(at("time/sps", 3000).is_some());
-    // 3 writes: 3 x (q_loss + nr_env_steps + nr_episodes + sps) + 2 episode metrics + 1 eval metric.
-    assert_eq!(scalars.len(), 15, "{scalars:?}");
+    assert_eq!(at("rollout/episode_return_last_100", 3000), Some(-150.5));
+    // 3 writes: 3 x (q_loss + nr_env_steps + nr_episodes + sps + last-100 mean) + 2 episode metrics + 1
+    // eval metric.
+    assert_eq!(scalars.len(), 18, "{scalars:?}");
     std::fs::remove_dir_all(&runs).unwrap();
 }
 

@@ -246,8 +246,8 @@ impl Logger {
             .then(|| self.recent_returns.iter().rev().take(count).sum::<f64>() / count as f64)
     }
 
-    /// Writes the metrics added since the last write, plus `steps/nr_env_steps`, `steps/nr_episodes` and
-    /// `time/sps`, at env step `global_step`.
+    /// Writes the metrics added since the last write, plus `steps/nr_env_steps`, `steps/nr_episodes`,
+    /// `time/sps` and (once an episode has ended) `rollout/episode_return_last_100`, at env step `global_step`.
     pub fn write(&mut self, global_step: u64) -> Result<()> {
         let now = Instant::now();
         let (last_time, last_step) = self.last_write;
@@ -261,6 +261,10 @@ impl Logger {
             .into_iter()
             .map(|(tag, (sum, count))| (tag, sum / count as f64))
             .collect();
+        // SB3's `rollout/ep_rew_mean`: the mean over the last 100 training episodes, at every write.
+        if let Some(recent) = self.recent_return() {
+            metrics.insert("rollout/episode_return_last_100".into(), recent);
+        }
         metrics.insert("steps/nr_env_steps".into(), global_step as f64);
         metrics.insert("steps/nr_episodes".into(), self.nr_episodes as f64);
         // One decimal: the high-update-ratio algorithms run at a few steps per second.
