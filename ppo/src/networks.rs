@@ -45,6 +45,15 @@ impl Linear {
         Ok(x.apply_op3(&weight, &bias, FusedLinear)?)
     }
 
+    /// `forward`, or `forward_detached` when `detached`.
+    fn apply(&self, x: &Tensor, detached: bool) -> Result<Tensor> {
+        if detached {
+            self.forward_detached(x)
+        } else {
+            self.forward(x)
+        }
+    }
+
     fn vars(&self) -> [&Var; 2] {
         [&self.weight, &self.bias]
     }
@@ -110,11 +119,7 @@ impl Mlp {
     fn run(&self, x: &Tensor, detached: bool) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = if detached {
-                layer.forward_detached(&h)?
-            } else {
-                layer.forward(&h)?
-            };
+            h = layer.apply(&h, detached)?;
             if i + 1 < self.layers.len() {
                 h = h.apply_op1(Tanh)?;
             }
@@ -227,16 +232,8 @@ impl NatureCnn {
             y = conv.forward(&y, detached)?.relu()?;
         }
         let y = y.flatten_from(1)?.contiguous()?;
-        let y = if detached {
-            self.hidden.forward_detached(&y)?.relu()?
-        } else {
-            self.hidden.forward(&y)?.relu()?
-        };
-        if detached {
-            self.output.forward_detached(&y)
-        } else {
-            self.output.forward(&y)
-        }
+        let y = self.hidden.apply(&y, detached)?.relu()?;
+        self.output.apply(&y, detached)
     }
 
     fn vars(&self) -> Vec<Var> {

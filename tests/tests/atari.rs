@@ -50,17 +50,16 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
     );
     // 4 copies x 256 steps of a near-random policy end several Breakout games (about 200 steps each); the
     // logged returns are game scores: whole numbers, unclipped, over all five lives.
-    let returns: Vec<f64> = progress(&runs)["rollout/episode_return"]
-        .iter()
-        .filter(|r| !r.is_empty())
-        .map(|r| r.parse().unwrap())
-        .collect();
+    let logged = |column: &str| -> Vec<f64> {
+        progress(&runs)[column]
+            .iter()
+            .filter(|r| !r.is_empty())
+            .map(|r| r.parse().unwrap())
+            .collect()
+    };
+    let returns = logged("rollout/episode_return");
     assert!(!returns.is_empty(), "no game ended:\n{stdout}");
-    let lengths: Vec<f64> = progress(&runs)["rollout/episode_length"]
-        .iter()
-        .filter(|r| !r.is_empty())
-        .map(|r| r.parse().unwrap())
-        .collect();
+    let lengths = logged("rollout/episode_length");
     assert!(
         lengths.iter().all(|&l| l > 50.0),
         "episodes are games of five lives, not single lives: {lengths:?}"

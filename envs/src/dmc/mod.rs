@@ -21,7 +21,7 @@ mod tasks;
 pub use tasks::{BallInCup, Cartpole, Cheetah, Finger, Hopper, Pendulum, Reacher, Walker};
 
 use crate::env::{Env, EnvSpec, PhysicalState, Step};
-use crate::mujoco::{check_library_version, route_mujoco_messages};
+use crate::mujoco::load_model;
 use crate::spaces::Space;
 use anyhow::{bail, Context, Result};
 use mujoco_rs::mujoco_c::{mjtDisableBit, mjtIntegrator, mjtJoint};
@@ -56,18 +56,7 @@ pub struct Physics {
 impl Physics {
     /// Loads `xml_file`; `control_timestep` is the task's (None: one physics step per control step).
     pub fn load(xml_file: &str, control_timestep: Option<f64>) -> Result<Physics> {
-        let path = assets_dir().join(xml_file);
-        if !path.is_file() {
-            bail!(
-                "DeepMind Control model {} not found: run scripts/setup (it fetches dm_control's XMLs)",
-                path.display()
-            );
-        }
-        check_library_version()?;
-        route_mujoco_messages();
-        let model = MjModel::from_xml(&path)
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .with_context(|| format!("loading MuJoCo model {}", path.display()))?;
+        let model = load_model(&assets_dir().join(xml_file), "dm_control's XMLs")?;
         let timestep = model.opt().timestep;
         let rk4 = model.opt().integrator == mjtIntegrator::mjINT_RK4 as i32;
         let n_sub_steps = match control_timestep {

@@ -69,19 +69,10 @@ pub struct Simulation {
 
 impl Simulation {
     pub fn load(xml_file: &str, frame_skip: usize) -> Result<Simulation> {
-        let path = assets_dir().join(xml_file);
-        if !path.is_file() {
-            bail!(
-                "MuJoCo model {} not found: run scripts/setup (it fetches Gymnasium's XMLs)",
-                path.display()
-            );
-        }
-        check_library_version()?;
-        route_mujoco_messages();
-        let model = MjModel::from_xml(&path)
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .with_context(|| format!("loading MuJoCo model {}", path.display()))?;
-        let model = Arc::new(model);
+        let model = Arc::new(load_model(
+            &assets_dir().join(xml_file),
+            "Gymnasium's XMLs",
+        )?);
         let data = MjData::new(model.clone());
         let init_qpos = data.qpos().to_vec();
         let init_qvel = data.qvel().to_vec();
@@ -174,8 +165,24 @@ impl Simulation {
     }
 }
 
+/// Loads the model XML at `path` (fetched by `scripts/setup`, which fetches `what`), with the library's
+/// version checked and its messages routed first.
+pub(crate) fn load_model(path: &std::path::Path, what: &str) -> Result<MjModel> {
+    if !path.is_file() {
+        bail!(
+            "MuJoCo model {} not found: run scripts/setup (it fetches {what})",
+            path.display()
+        );
+    }
+    check_library_version()?;
+    route_mujoco_messages();
+    MjModel::from_xml(path)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("loading MuJoCo model {}", path.display()))
+}
+
 /// mujoco-rs panics on a library of another version; say what to do instead.
-pub(crate) fn check_library_version() -> Result<()> {
+fn check_library_version() -> Result<()> {
     let linked = unsafe { mujoco_rs::mujoco_c::mj_version() } as u32;
     let expected = mujoco_rs::mujoco_c::mjVERSION_HEADER;
     if linked != expected {
@@ -189,7 +196,7 @@ pub(crate) fn check_library_version() -> Result<()> {
 
 /// Sends MuJoCo's warnings and errors to stderr, each distinct one once, instead of MuJoCo's default: stdout (where it
 /// would corrupt `envs trace` output) and a `MUJOCO_LOG.TXT` in the working directory.
-pub(crate) fn route_mujoco_messages() {
+fn route_mujoco_messages() {
     static ROUTED: Once = Once::new();
     fn print_once(message: &MjLogMessage) {
         static SEEN: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
