@@ -7,7 +7,8 @@ same statistics for rlx-rs and SB3) and DIR/<name>.seconds (wall time).
 Writes DIR/reward_curves.png (mean and standard-deviation band over seeds), DIR/relative_speed.png (steps/s
 normalised by SB3 on CPU, with the seeds' standard deviation), DIR/beyond_the_paper.png, and
 reproduction/REPRODUCTION-<folder name>.md with the tables behind each figure, the machine and the versions.
-Usage: plot_reproduction.py DIR BUDGET SEEDS SAC_STEPS PPO_STEPS OFF_STEPS ON_STEPS
+Usage: plot_reproduction.py DIR BUDGET SEEDS SAC_STEPS PPO_STEPS OFF_STEPS ON_STEPS [--root-copy]
+(--root-copy also writes REPRODUCTION.md at the repository root, its figure links relative to the root.)
 """
 
 import csv
@@ -46,12 +47,45 @@ def curves(folder, prefix, column="rollout/episode_return"):
 
 
 def band(axis, steps, runs, label, colour):
-    columns = list(zip(*runs))
-    mean = [statistics.fmean(c) if not any(math.isnan(v) for v in c) else math.nan for c in columns]
-    std = [statistics.pstdev(c) if not any(math.isnan(v) for v in c) else math.nan for c in columns]
+    mean, std = mean_std(runs)
     axis.plot(steps, mean, color=colour, label=f"{label} ({len(runs)} seeds)")
     axis.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                       color=colour, alpha=0.2)
+
+
+def mean_std(runs):
+    """Per logged step: mean and standard deviation over seeds (NaN where a seed has no episode yet)."""
+    columns = list(zip(*runs))
+    complete = [not any(math.isnan(v) for v in c) for c in columns]
+    return ([statistics.fmean(c) if ok else math.nan for c, ok in zip(columns, complete)],
+            [statistics.pstdev(c) if ok else math.nan for c, ok in zip(columns, complete)])
+
+
+def band_agreement(rlx, sb3):
+    """Over rlx-rs's logged points (those where both sides have finished episodes), at SB3's nearest logged
+    step: how many put rlx-rs's seed mean inside SB3's mean +- std band, how many have the two bands overlap,
+    and how many points there are."""
+    (rlx_steps, rlx_runs), (sb3_steps, sb3_runs) = rlx, sb3
+    rlx_mean, rlx_std = mean_std(rlx_runs)
+    sb3_mean, sb3_std = mean_std(sb3_runs)
+    inside = overlap = total = 0
+    for step, value, spread in zip(rlx_steps, rlx_mean, rlx_std):
+        nearest = min(range(len(sb3_steps)), key=lambda i: abs(sb3_steps[i] - step))
+        if math.isnan(value) or math.isnan(sb3_mean[nearest]):
+            continue
+        total += 1
+        gap = abs(value - sb3_mean[nearest])
+        inside += gap <= sb3_std[nearest]
+        overlap += gap <= sb3_std[nearest] + spread
+    return inside, overlap, total
+
+
+def checkpoints(steps, runs, count=5):
+    """Mean +- std over seeds at `count` evenly spaced logged steps (the table behind a curve)."""
+    mean, std = mean_std(runs)
+    defined = [i for i, m in enumerate(mean) if not math.isnan(m)]
+    picks = sorted({defined[round(k * (len(defined) - 1) / (count - 1))] for k in range(count)})
+    return [(steps[i], mean[i], std[i]) for i in picks]
 
 
 def final_returns(runs, steps):
@@ -83,24 +117,54 @@ def command_output(command):
 def main():
     folder, budget = sys.argv[1], sys.argv[2]
     seeds, sac_steps, ppo_steps, off_steps, on_steps = (int(a) for a in sys.argv[3:8])
+    root_copy = "--root-copy" in sys.argv[8:]
     colours = {"rlx": "tab:orange", "sb3": "tab:blue"}
     report = [f"# Reproduction of the paper's results: `scripts/reproduce --budget {budget}`", ""]
+    if budget == "small":
+        report += ["What this budget can say: whether rlx-rs learns the way SB3 does over the first part of "
+                   f"each curve ({sac_steps} SAC steps on Humanoid-v4, where the paper runs 1M; {ppo_steps} PPO "
+                   "steps on Walker2d-v4), with 3 seeds a side, and how fast each trains on this machine. It "
+                   "cannot say where the curves end: the paper budget (`--budget paper`, 6 seeds, days of CPU) "
+                   "does.", ""]
+    else:
+        report += ["The paper's budgets: 6 seeds a side, SAC 1M and PPO 5M steps, speed from separate runs of "
+                   "50k SAC and 500k PPO steps.", ""]
 
     # 1. Reward parity.
     figure, axes = plt.subplots(1, 2, figsize=(12, 4))
     table = ["| task | implementation | seeds | final return, mean +- std | seed range |", "|---|---|---|---|---|"]
+    curve_table = ["| task | implementation | " + " | ".join(f"point {i + 1}" for i in range(5)) + " |",
+                   "|---|---|" + "---|" * 5]
+    verdicts = []
     for axis, (algo, env, title) in zip(axes, [("sac", "Humanoid-v4", "SAC"), ("ppo", "Walker2d-v4", "PPO")]):
         # SAC as the paper plots it: SB3's 100-episode running mean (rlx-rs logs the same statistic).
         column = "rollout/episode_return_last_100" if algo == "sac" else "rollout/episode_return"
+        found_by_impl, finals_by_impl = {}, {}
         for impl, label in [("sb3", "SB3"), ("rlx", "rlx-rs")]:
             found = curves(folder, f"{algo}-{impl}-{env}", column)
             if found is None:
                 continue
             steps, runs = found
+            found_by_impl[impl] = found
             band(axis, steps, runs, label, colours[impl])
             finals = final_returns(runs, steps)
+            finals_by_impl[impl] = finals
             table.append(f"| {title} {env} | {label} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
                          f"{statistics.pstdev(finals):.0f} | {min(finals):.0f} .. {max(finals):.0f} |")
+            curve_table.append(f"| {title} {env} | {label} | " + " | ".join(
+                f"{m:.0f} +- {d:.0f} @ {s}" for s, m, d in checkpoints(steps, runs)) + " |")
+        if len(found_by_impl) == 2:
+            inside, overlap, total = band_agreement(found_by_impl["rlx"], found_by_impl["sb3"])
+            rlx_final = statistics.fmean(finals_by_impl["rlx"])
+            sb3_finals = finals_by_impl["sb3"]
+            low = statistics.fmean(sb3_finals) - statistics.pstdev(sb3_finals)
+            high = statistics.fmean(sb3_finals) + statistics.pstdev(sb3_finals)
+            where = "inside" if low <= rlx_final <= high else ("above" if rlx_final > high else "below")
+            verdicts.append(f"- {title} on {env}: at {inside} of {total} logged points "
+                            f"({100 * inside / max(total, 1):.0f}%) rlx-rs's mean lies inside SB3's mean +- std "
+                            f"band, at {overlap} ({100 * overlap / max(total, 1):.0f}%) the two bands overlap; "
+                            f"rlx-rs's final mean {rlx_final:.0f} is {where} SB3's final band {low:.0f} .. "
+                            f"{high:.0f}.")
         axis.set_title(f"{title} on {env}")
         axis.set_xlabel("env steps")
         axis.set_ylabel("training episode return")
@@ -108,12 +172,14 @@ def main():
         axis.legend()
     figure.tight_layout()
     figure.savefig(os.path.join(folder, "reward_curves.png"), dpi=100)
-    report += ["## Reward parity", "", "![reward curves](" + folder + "/reward_curves.png)", "",
+    report += ["## Reward parity", "", "![reward curves](FIGURES/reward_curves.png)", "",
                f"SAC on Humanoid-v4 ({sac_steps} steps) and PPO on Walker2d-v4 ({ppo_steps} steps), the paper's "
                "hyperparameter table, mean and standard deviation over seeds. SAC's curves are the 100-episode "
                "running mean (SB3's `ep_rew_mean`, as the paper plots SAC), PPO's the mean of the episodes that "
                "ended in each iteration. Final return: the mean of each run's log rows in its last 10% of "
-               "steps.", ""] + table + [""]
+               "steps.", ""] + table + ["", "The curves at five evenly spaced logged steps (mean +- std over "
+                                        "seeds @ step):", ""] + curve_table + ["", "Against SB3's band:", ""]
+    report += verdicts + [""]
 
     # 2. Relative speed, normalised by SB3 on CPU.
     speed_source = "speed-" if glob.glob(os.path.join(folder, "speed-*.seconds")) else ""
@@ -145,7 +211,7 @@ def main():
     figure.savefig(os.path.join(folder, "relative_speed.png"), dpi=100)
     how = ("separate runs of 50k SAC and 500k PPO steps, as the paper measures" if speed_source else
            "the reward runs above: total steps over wall time, start-up and SAC's learning_starts included")
-    report += ["## Relative speed", "", "![relative speed](" + folder + "/relative_speed.png)", "",
+    report += ["## Relative speed", "", "![relative speed](FIGURES/relative_speed.png)", "",
                f"Steps/s from {how}; one run per core, each single-threaded.", ""] + rows + [""]
 
     # 3. Beyond the paper: every rlx-rs algorithm on Hopper-v5.
@@ -171,7 +237,7 @@ def main():
     axis.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(os.path.join(folder, "beyond_the_paper.png"), dpi=100)
-    report += ["## Beyond the paper", "", "![beyond the paper](" + folder + "/beyond_the_paper.png)", "",
+    report += ["## Beyond the paper", "", "![beyond the paper](FIGURES/beyond_the_paper.png)", "",
                "RL-X's defaults at 64 hidden units; PPO and ESPO with the paper's PPO configuration.", ""] + rows + [""]
 
     # The machine, versions and commands.
@@ -187,10 +253,15 @@ def main():
                "scripts/compare_sb3_sac.py and scripts/compare_sb3_ppo.py.", ""]
     os.makedirs("reproduction", exist_ok=True)
     # Named after the run folder: reproduction/REPRODUCTION-small.md for reproduction/small.
+    # Figure links relative to each report: reproduction/<name>/ from reproduction/, the full path from the root.
     name = os.path.basename(os.path.normpath(folder))
+    text = "\n".join(report)
     with open(os.path.join("reproduction", f"REPRODUCTION-{name}.md"), "w") as file:
-        file.write("\n".join(report))
-    print("\n".join(report))
+        file.write(text.replace("(FIGURES/", f"({name}/"))
+    if root_copy:
+        with open("REPRODUCTION.md", "w") as file:
+            file.write(text.replace("(FIGURES/", f"(reproduction/{name}/"))
+    print(text)
 
 
 if __name__ == "__main__":
