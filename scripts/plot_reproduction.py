@@ -64,11 +64,12 @@ def mean_std(runs):
 def band_agreement(rlx, sb3):
     """Over rlx-rs's logged points (those where both sides have finished episodes), at SB3's nearest logged
     step: how many put rlx-rs's seed mean inside SB3's mean +- std band, how many have the two bands overlap,
-    and how many points there are."""
+    how many points there are, and the gaps between the two means relative to SB3's."""
     (rlx_steps, rlx_runs), (sb3_steps, sb3_runs) = rlx, sb3
     rlx_mean, rlx_std = mean_std(rlx_runs)
     sb3_mean, sb3_std = mean_std(sb3_runs)
     inside = overlap = total = 0
+    gaps = []
     for step, value, spread in zip(rlx_steps, rlx_mean, rlx_std):
         nearest = min(range(len(sb3_steps)), key=lambda i: abs(sb3_steps[i] - step))
         if math.isnan(value) or math.isnan(sb3_mean[nearest]):
@@ -77,7 +78,8 @@ def band_agreement(rlx, sb3):
         gap = abs(value - sb3_mean[nearest])
         inside += gap <= sb3_std[nearest]
         overlap += gap <= sb3_std[nearest] + spread
-    return inside, overlap, total
+        gaps.append(gap / max(abs(sb3_mean[nearest]), 1e-9))
+    return inside, overlap, total, gaps
 
 
 def checkpoints(steps, runs, count=5):
@@ -154,15 +156,20 @@ def main():
             curve_table.append(f"| {title} {env} | {label} | " + " | ".join(
                 f"{m:.0f} +- {d:.0f} @ {s}" for s, m, d in checkpoints(steps, runs)) + " |")
         if len(found_by_impl) == 2:
-            inside, overlap, total = band_agreement(found_by_impl["rlx"], found_by_impl["sb3"])
+            inside, overlap, total, gaps = band_agreement(found_by_impl["rlx"], found_by_impl["sb3"])
             rlx_final = statistics.fmean(finals_by_impl["rlx"])
             sb3_finals = finals_by_impl["sb3"]
             low = statistics.fmean(sb3_finals) - statistics.pstdev(sb3_finals)
             high = statistics.fmean(sb3_finals) + statistics.pstdev(sb3_finals)
             where = "inside" if low <= rlx_final <= high else ("above" if rlx_final > high else "below")
-            verdicts.append(f"- {title} on {env}: at {inside} of {total} logged points "
+            sb3_mean, sb3_std = mean_std(found_by_impl["sb3"][1])
+            sb3_spread = statistics.median(d / abs(m) for m, d in zip(sb3_mean, sb3_std) if m == m and m)
+            verdicts.append(f"- {title} on {env} (SB3's own seeds spread by {100 * sb3_spread:.1f}% of its "
+                            f"mean at the median point): at {inside} of {total} logged points "
                             f"({100 * inside / max(total, 1):.0f}%) rlx-rs's mean lies inside SB3's mean +- std "
-                            f"band, at {overlap} ({100 * overlap / max(total, 1):.0f}%) the two bands overlap; "
+                            f"band, at {overlap} ({100 * overlap / max(total, 1):.0f}%) the two bands overlap, "
+                            f"and the two means differ by {100 * statistics.median(gaps):.1f}% of SB3's at the "
+                            f"median point ({100 * max(gaps):.1f}% at most); "
                             f"rlx-rs's final mean {rlx_final:.0f} is {where} SB3's final band {low:.0f} .. "
                             f"{high:.0f}.")
         axis.set_title(f"{title} on {env}")
