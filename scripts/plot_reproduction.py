@@ -245,7 +245,9 @@ def main():
     figure.tight_layout()
     figure.savefig(os.path.join(folder, "beyond_the_paper.png"), dpi=100)
     report += ["## Beyond the paper", "", "![beyond the paper](FIGURES/beyond_the_paper.png)", "",
-               "RL-X's defaults at 64 hidden units; PPO and ESPO with the paper's PPO configuration.", ""] + rows + [""]
+               "RL-X's defaults at 64 hidden units; PPO and ESPO with the paper's PPO configuration. "
+               f"Off-policy runs take {off_steps} steps and on-policy ones {on_steps} (10x, as on-policy methods "
+               "need); the table ranks how fast each learns within its budget, not where it ends up.", ""] + rows + [""]
 
     # The machine, versions and commands.
     cpu = command_output(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"]) or platform.processor()
