@@ -2,32 +2,12 @@
 //!
 //! candle-nn's AdamW builds about a dozen temporary tensors per parameter and step, and its moments are
 //! private (so a checkpoint could not hold them). Here the moments are plain vectors and each update is a
-//! candle in-place op: no allocation per step. A long tensor (a whole critic ensemble's weights) is updated
-//! by two threads, half each: the pass is memory-bound and a second core halves it.
+//! candle in-place op: no allocation per step.
 
 use anyhow::{bail, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor, Var};
 use std::cell::{Cell, RefCell};
-
-/// Tensors at least this long are updated on two threads. Below it, starting a thread (~20 us) costs more
-/// than it saves; at 256 hidden units a 10-critic ensemble (~700k weights) is far above it.
-const TWO_THREADS_MIN_LEN: usize = 1 << 17;
-
-/// Runs `first` here and `second` on a thread of its own, and returns both results.
-fn on_two_threads<A, B: Send>(
-    first: impl FnOnce() -> A,
-    second: impl FnOnce() -> B + Send,
-) -> (A, B) {
-    std::thread::scope(|scope| {
-        let second = scope.spawn(second);
-        let first = first();
-        let second = second
-            .join()
-            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-        (first, second)
-    })
-}
 
 /// Adam (Kingma & Ba 2015) exactly as PyTorch's default `torch.optim.Adam` (no weight decay).
 pub struct Adam {
@@ -43,9 +23,10 @@ pub struct Adam {
     pub second_moments: Vec<Vec<f32>>,
 }
 
-/// Adam's scalars for one step.
-#[derive(Clone, Copy)]
-struct AdamCoefficients {
+/// The update of one parameter, as an in-place op on it with its gradient as the operand.
+struct AdamStep<'a> {
+    first_moment: RefCell<&'a mut [f32]>,
+    second_moment: RefCell<&'a mut [f32]>,
     beta1: f32,
     beta2: f32,
     eps: f32,
@@ -53,13 +34,6 @@ struct AdamCoefficients {
     step_size: f32,
     /// sqrt(1 - beta2^t)
     bias_correction2_sqrt: f32,
-}
-
-/// The update of one parameter, as an in-place op on it with its gradient as the operand.
-struct AdamStep<'a> {
-    first_moment: RefCell<&'a mut [f32]>,
-    second_moment: RefCell<&'a mut [f32]>,
-    coefficients: AdamCoefficients,
     /// Sum of the squared gradient entries, accumulated for the logged gradient norm.
     squared_norm: Cell<f64>,
 }
@@ -103,23 +77,7 @@ impl InplaceOp2 for AdamStep<'_> {
         let grad = contiguous(self.name(), grad, gl)?;
         let mut m = self.first_moment.borrow_mut();
         let mut v = self.second_moment.borrow_mut();
-        let n = param.len().min(grad.len()).min(m.len()).min(v.len());
-        let (param, grad, m, v) = (&mut param[..n], &grad[..n], &mut m[..n], &mut v[..n]);
-        let c = self.coefficients;
-        let squared_norm = if n < TWO_THREADS_MIN_LEN {
-            adam_kernel(c, param, grad, m, v)
-        } else {
-            let half = n / 2;
-            let (param_a, param_b) = param.split_at_mut(half);
-            let (grad_a, grad_b) = grad.split_at(half);
-            let (m_a, m_b) = m.split_at_mut(half);
-            let (v_a, v_b) = v.split_at_mut(half);
-            let (a, b) = on_two_threads(
-                || adam_kernel(c, param_a, grad_a, m_a, v_a),
-                || adam_kernel(c, param_b, grad_b, m_b, v_b),
-            );
-            a + b
-        };
+        let squared_norm = adam_kernel(self, param, grad, &mut m, &mut v);
         self.squared_norm
             .set(self.squared_norm.get() + f64::from(squared_norm));
         Ok(())
@@ -129,13 +87,7 @@ impl InplaceOp2 for AdamStep<'_> {
 /// The Adam arithmetic over one parameter; returns the sum of squared gradients. Compiled a second time
 /// with AVX-512 enabled, picked at run time: the baseline x86-64 build would do the square root and
 /// division one element at a time, which made this loop 15% of a whole SAC update.
-fn adam_kernel(
-    s: AdamCoefficients,
-    param: &mut [f32],
-    grad: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-) -> f32 {
+fn adam_kernel(s: &AdamStep, param: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU supports AVX-512F, checked just above.
@@ -147,7 +99,7 @@ fn adam_kernel(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn adam_kernel_avx512(
-    s: AdamCoefficients,
+    s: &AdamStep,
     param: &mut [f32],
     grad: &[f32],
     m: &mut [f32],
@@ -158,7 +110,7 @@ unsafe fn adam_kernel_avx512(
 
 #[inline(always)]
 fn adam_kernel_portable(
-    s: AdamCoefficients,
+    s: &AdamStep,
     param: &mut [f32],
     grad: &[f32],
     m: &mut [f32],
@@ -226,13 +178,11 @@ impl Adam {
             let step = AdamStep {
                 first_moment: RefCell::new(m),
                 second_moment: RefCell::new(v),
-                coefficients: AdamCoefficients {
-                    beta1: self.beta1 as f32,
-                    beta2: self.beta2 as f32,
-                    eps: self.eps as f32,
-                    step_size: (self.learning_rate / (1.0 - self.beta1.powi(t))) as f32,
-                    bias_correction2_sqrt: (1.0 - self.beta2.powi(t)).sqrt() as f32,
-                },
+                beta1: self.beta1 as f32,
+                beta2: self.beta2 as f32,
+                eps: self.eps as f32,
+                step_size: (self.learning_rate / (1.0 - self.beta1.powi(t))) as f32,
+                bias_correction2_sqrt: (1.0 - self.beta2.powi(t)).sqrt() as f32,
                 squared_norm: Cell::new(0.0),
             };
             param.as_tensor().inplace_op2(&grad.contiguous()?, &step)?;
@@ -261,22 +211,8 @@ impl InplaceOp2 for Polyak {
     ) -> candle_core::Result<()> {
         let target = contiguous_mut(self.name(), target, tl)?;
         let source = contiguous(self.name(), source, sl)?;
-        let tau = self.tau;
-        let average = move |target: &mut [f32], source: &[f32]| {
-            for (t, &s) in target.iter_mut().zip(source) {
-                *t = (1.0 - tau) * *t + tau * s;
-            }
-        };
-        if target.len() < TWO_THREADS_MIN_LEN {
-            average(target, source);
-        } else {
-            let half = target.len() / 2;
-            let (target_a, target_b) = target.split_at_mut(half);
-            let (source_a, source_b) = source.split_at(half.min(source.len()));
-            on_two_threads(
-                || average(target_a, source_a),
-                || average(target_b, source_b),
-            );
+        for (t, &s) in target.iter_mut().zip(source) {
+            *t = (1.0 - self.tau) * *t + self.tau * s;
         }
         Ok(())
     }
@@ -321,38 +257,6 @@ mod tests {
         }
         let end: Vec<f32> = x.as_tensor().to_vec1().unwrap();
         assert!(end.iter().all(|v| (v - 3.0).abs() < 1e-2), "{end:?}");
-    }
-
-    /// A tensor long enough for two threads: both halves get the update, and the gradient norm sums both.
-    #[test]
-    fn long_tensors_are_updated_whole_on_two_threads() {
-        let n = TWO_THREADS_MIN_LEN + 3;
-        let start: Vec<f32> = (0..n).map(|i| (i % 7) as f32 - 3.0).collect();
-        let x = Var::from_tensor(&Tensor::new(start.as_slice(), &Device::Cpu).unwrap()).unwrap();
-        let mut adam = Adam::new(vec![x.clone()], 0.1);
-        // The gradient of sum(x^2) / 2 is x itself; Adam's first step is lr * sign(gradient).
-        let loss = (x.as_tensor().sqr().unwrap().sum_all().unwrap() * 0.5).unwrap();
-        let norm = adam.minimize(&loss).unwrap();
-        let expected_norm = start.iter().map(|&g| f64::from(g * g)).sum::<f64>().sqrt();
-        assert!(
-            (norm - expected_norm).abs() < 1e-4 * expected_norm,
-            "{norm} vs {expected_norm}"
-        );
-        let after: Vec<f32> = x.as_tensor().to_vec1().unwrap();
-        for (i, (&a, &s)) in after.iter().zip(&start).enumerate() {
-            let expected = s - 0.1 * if s == 0.0 { 0.0 } else { s.signum() };
-            assert!(
-                (a - expected).abs() < 1e-5,
-                "element {i}: {a} vs {expected}"
-            );
-        }
-
-        let target =
-            Var::from_tensor(&Tensor::zeros(n, candle_core::DType::F32, &Device::Cpu).unwrap())
-                .unwrap();
-        polyak_update(std::slice::from_ref(&target), std::slice::from_ref(&x), 0.5).unwrap();
-        let averaged: Vec<f32> = target.as_tensor().to_vec1().unwrap();
-        assert!(averaged.iter().zip(&after).all(|(t, a)| *t == 0.5 * a));
     }
 
     #[test]
