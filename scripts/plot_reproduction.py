@@ -257,9 +257,11 @@ def main():
                f"- CPU: {cpu.strip()} ({os.cpu_count()} cores); {platform.platform()}",
                f"- {command_output(['rustc', '--version'])}; Python {platform.python_version()}; "
                + ", ".join(v for v in versions if v.lower().replace("_", "-").startswith(wanted)),
-               f"- `scripts/reproduce --budget {budget}` ({seeds} seeds); rlx-rs runs are `target/release/<algo> "
-               "--nr-hidden-units 64 --threads 1 ...` (the exact flags are in scripts/reproduce), SB3's are "
-               "scripts/compare_sb3_sac.py and scripts/compare_sb3_ppo.py.", ""]
+               f"- `scripts/reproduce --budget {budget}` ({seeds} seeds), which runs:", ""]
+    commands = os.path.join(folder, "commands.md")
+    if os.path.exists(commands):
+        with open(commands) as file:
+            report += [line.rstrip("\n") for line in file] + [""]
     os.makedirs("reproduction", exist_ok=True)
     # Named after the run folder: reproduction/REPRODUCTION-small.md for reproduction/small.
     # Figure links relative to each report: reproduction/<name>/ from reproduction/, the full path from the root.
