@@ -125,7 +125,7 @@ def main():
     if budget == "small":
         report += ["What this budget can say: whether rlx-rs learns the way SB3 does over the first part of "
                    f"each curve ({sac_steps} SAC steps on Humanoid-v4, where the paper runs 1M; {ppo_steps} PPO "
-                   "steps on Walker2d-v4), with 3 seeds a side, and how fast each trains on this machine. It "
+                   f"steps on Walker2d-v4), with {seeds} seeds a side, and how fast each trains on this machine. It "
                    "cannot say where the curves end: the paper budget (`--budget paper`, 6 seeds, days of CPU) "
                    "does.", ""]
     else:
@@ -163,7 +163,8 @@ def main():
             high = statistics.fmean(sb3_finals) + statistics.pstdev(sb3_finals)
             where = "inside" if low <= rlx_final <= high else ("above" if rlx_final > high else "below")
             sb3_mean, sb3_std = mean_std(found_by_impl["sb3"][1])
-            sb3_spread = statistics.median(d / abs(m) for m, d in zip(sb3_mean, sb3_std) if m == m and m)
+            spreads = [d / abs(m) for m, d in zip(sb3_mean, sb3_std) if not math.isnan(m) and m != 0]
+            sb3_spread = statistics.median(spreads) if spreads else math.nan
             verdicts.append(f"- {title} on {env} (SB3's own seeds spread by {100 * sb3_spread:.1f}% of its "
                             f"mean at the median point): at {inside} of {total} logged points "
                             f"({100 * inside / max(total, 1):.0f}%) rlx-rs's mean lies inside SB3's mean +- std "
