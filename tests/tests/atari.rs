@@ -50,8 +50,9 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
     );
     // 4 copies x 256 steps of a near-random policy end several Breakout games (about 200 steps each); the
     // logged returns are game scores: whole numbers, unclipped, over all five lives.
+    let table = progress(&runs);
     let logged = |column: &str| -> Vec<f64> {
-        progress(&runs)[column]
+        table[column]
             .iter()
             .filter(|r| !r.is_empty())
             .map(|r| r.parse().unwrap())
