@@ -88,7 +88,7 @@ pub struct Hyperparameters {
     #[arg(long, default_value_t = 0.99)]
     pub gamma: f64,
     /// Entropy the temperature is tuned towards: `auto` is -(action dimensions).
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value = "auto", allow_negative_numbers = true)]
     pub target_entropy: TargetEntropy,
     /// Lower clip of the policy's log standard deviation.
     #[arg(long, default_value_t = -20.0, allow_negative_numbers = true)]

@@ -1,7 +1,7 @@
 //! The four SAC-family crates (tqc, redq, droq, aqe) on MuJoCo Hopper, as a user drives them: `--env hopper`
 //! trains and saves, `--resume` continues the run from `models/latest` with its counters, and `--mode test`
-//! runs the saved policy on the env it was trained on. Tiny networks and short runs: this checks the plumbing, the Pendulum tests check
-//! the learning.
+//! runs the saved policy on the env it was trained on. Tiny networks and short runs: this checks the
+//! plumbing, the Pendulum tests check the learning. Also the flags the family shares with `sac`.
 
 use rlx_tests::{binary, progress, test_mode_returns};
 use std::path::PathBuf;
@@ -108,4 +108,36 @@ fn droq_trains_resumes_and_tests_on_hopper() {
 #[test]
 fn aqe_trains_resumes_and_tests_on_hopper() {
     trains_resumes_and_tests_on_hopper("aqe", "steps/nr_policy_updates");
+}
+
+/// Flags whose values are usually negative take them as typed: `--target-entropy -1` (the REDQ and DroQ papers'
+/// Hopper setting), not only `--target-entropy=-1`.
+#[test]
+fn negative_flag_values_are_accepted() {
+    for crate_name in ["sac", "tqc", "redq", "droq", "aqe"] {
+        let output = run(
+            crate_name,
+            &[
+                "--env",
+                "pendulum",
+                "--mode",
+                "show-config",
+                "--target-entropy",
+                "-1",
+                "--log-std-min",
+                "-5",
+            ],
+        );
+        let config: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        assert_eq!(
+            config["target_entropy"],
+            serde_json::json!({"Value": -1.0}),
+            "{crate_name}"
+        );
+        assert_eq!(
+            config["log_std_min"],
+            serde_json::json!(-5.0),
+            "{crate_name}"
+        );
+    }
 }
