@@ -122,7 +122,7 @@ pub struct VecStep {
     pub observations: Vec<f32>,
     /// The true next observation of this transition, also for copies that were reset (store this one in a
     /// replay buffer, and bootstrap from it on truncation).
-    pub final_observations: Vec<f32>,
+    pub next_observations: Vec<f32>,
     pub rewards: Vec<f32>,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
@@ -136,7 +136,7 @@ pub struct VecStep {
 struct Copy {
     env: Box<dyn Env>,
     observation: Vec<f32>,
-    final_observation: Vec<f32>,
+    next_observation: Vec<f32>,
     info: Vec<f64>,
     reward: f64,
     terminated: bool,
@@ -150,7 +150,7 @@ impl Copy {
     fn step(&mut self, action: &[f32]) -> Result<()> {
         let step = self
             .env
-            .step(action, &mut self.final_observation, &mut self.info)?;
+            .step(action, &mut self.next_observation, &mut self.info)?;
         self.reward = step.reward;
         self.terminated = step.terminated;
         self.truncated = step.truncated;
@@ -168,7 +168,7 @@ impl Copy {
             self.episode_length = 0;
             self.env.reset(None, &mut self.observation)?;
         } else {
-            self.observation.copy_from_slice(&self.final_observation);
+            self.observation.copy_from_slice(&self.next_observation);
         }
         Ok(())
     }
@@ -215,7 +215,7 @@ impl VecEnv {
             .map(|env| Copy {
                 env,
                 observation: vec![0.0; obs_dim],
-                final_observation: vec![0.0; obs_dim],
+                next_observation: vec![0.0; obs_dim],
                 info: vec![0.0; info_dim],
                 reward: 0.0,
                 terminated: false,
@@ -240,7 +240,7 @@ impl VecEnv {
         let n = copies.len();
         let last = VecStep {
             observations: vec![0.0; n * obs_dim],
-            final_observations: vec![0.0; n * obs_dim],
+            next_observations: vec![0.0; n * obs_dim],
             rewards: vec![0.0; n],
             terminated: vec![false; n],
             truncated: vec![false; n],
@@ -276,7 +276,7 @@ impl VecEnv {
             copy.env
                 .reset(Some(self.seed + i as u64), &mut copy.observation)
                 .with_context(|| format!("resetting env copy {i}"))?;
-            copy.final_observation.copy_from_slice(&copy.observation);
+            copy.next_observation.copy_from_slice(&copy.observation);
             copy.info.fill(0.0);
             (copy.reward, copy.terminated, copy.truncated) = (0.0, false, false);
             (copy.episode_return, copy.episode_length, copy.ended) = (0.0, 0, None);
@@ -337,8 +337,8 @@ impl VecEnv {
         last.episodes.clear();
         for (i, copy) in self.copies.iter().enumerate() {
             last.observations[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(&copy.observation);
-            last.final_observations[i * obs_dim..(i + 1) * obs_dim]
-                .copy_from_slice(&copy.final_observation);
+            last.next_observations[i * obs_dim..(i + 1) * obs_dim]
+                .copy_from_slice(&copy.next_observation);
             last.infos[i * info_dim..(i + 1) * info_dim].copy_from_slice(&copy.info);
             last.rewards[i] = copy.reward as f32;
             last.terminated[i] = copy.terminated;

@@ -64,7 +64,7 @@ fn threads_do_not_change_mujoco_rollouts() {
                 .map(|i| ((t * 13 + i * 7) % 11) as f32 / 5.0 - 1.0)
                 .collect();
             let step = vec_env.step(&actions).unwrap();
-            log.push(step.final_observations.clone());
+            log.push(step.next_observations.clone());
             log.push(step.rewards.clone());
             log.push(
                 step.episodes

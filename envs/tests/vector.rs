@@ -23,7 +23,7 @@ fn rollout(name: &str, nr_envs: usize, threads: usize, steps: usize) -> Vec<Stri
         log.push(format!(
             "{:?} {:?} {:?} {:?} {:?} {:?}",
             step.observations,
-            step.final_observations,
+            step.next_observations,
             step.rewards,
             step.terminated,
             step.truncated,
@@ -64,7 +64,7 @@ fn copy_i_is_seeded_with_seed_plus_i() {
 }
 
 #[test]
-fn finished_copies_report_their_final_observation_and_reset() {
+fn finished_copies_report_their_next_observation_and_reset() {
     // Pendulum truncates every episode at 200 steps: compare against a single env stepped by hand.
     let mut vec_env = VecEnv::new("pendulum", 2, 3, 1).unwrap();
     vec_env.reset().unwrap();
@@ -78,7 +78,7 @@ fn finished_copies_report_their_final_observation_and_reset() {
         let reference_step = reference.step(&[0.5], &mut obs, &mut info).unwrap();
         expected_return += reference_step.reward;
         assert_eq!(
-            step.final_observations[0..3],
+            step.next_observations[0..3],
             obs[..],
             "step {t}: true next observation"
         );
@@ -93,7 +93,7 @@ fn finished_copies_report_their_final_observation_and_reset() {
             assert_eq!(step.episodes[0].episode_length, 200);
             assert!((step.episodes[0].episode_return - expected_return).abs() < 1e-9);
             // The copy was reset: the next observation starts a new episode from the continued stream.
-            assert_ne!(step.observations[0..3], step.final_observations[0..3]);
+            assert_ne!(step.observations[0..3], step.next_observations[0..3]);
             let mut reset_obs = vec![0.0; 3];
             reference.reset(None, &mut reset_obs).unwrap();
             assert_eq!(step.observations[0..3], reset_obs[..]);

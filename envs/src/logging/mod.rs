@@ -151,6 +151,34 @@ impl Logger {
         Logger::with(run, run_dir, csv, total_timesteps, global_step, nr_episodes)
     }
 
+    /// [`Logger::create`] for a new run, or [`Logger::resume`] for one continued from a checkpoint at
+    /// `resumed = (global_step, nr_episodes)`.
+    pub fn open(
+        run: &RunArgs,
+        config: &impl Serialize,
+        total_timesteps: u64,
+        resumed: Option<(u64, u64)>,
+    ) -> Result<Logger> {
+        match resumed {
+            None => Logger::create(run, config, total_timesteps),
+            Some((global_step, nr_episodes)) => Logger::resume(run, total_timesteps, global_step, nr_episodes),
+        }
+    }
+
+    /// Adds one vector step's env infos and finished episodes (see [`Logger::add_env_infos`] and
+    /// [`Logger::add_episodes`]).
+    pub fn add_step(&mut self, info_names: &[String], step: &crate::VecStep) {
+        self.add_env_infos(info_names, &step.infos);
+        self.add_episodes(&step.episodes);
+    }
+
+    /// Adds a list of named metrics (see [`Logger::add`]).
+    pub fn add_all(&mut self, metrics: &[(&str, f64)]) {
+        for (name, value) in metrics {
+            self.add(name, *value);
+        }
+    }
+
     fn with(
         run: &RunArgs,
         run_dir: PathBuf,

@@ -1,0 +1,493 @@
+//! Critic ensembles as single candle custom ops: [`EnsembleMlp`], every member a whole ReLU MLP (TQC, REDQ,
+//! AQE), and [`EnsembleLinear`], one layer for every member (DroQ, whose layers have dropout and LayerNorm
+//! between them); forward and backward written against gemm, the members split over two threads when the
+//! layers are wide. [`Ensemble`] holds an [`EnsembleMlp`]'s weights.
+//!
+//! Why one op for the whole ensemble: REDQ runs 20 critic steps of 10 critics per env step. As candle ops,
+//! each layer of each critic is several graph nodes, and every node's backward allocates, zero-fills and adds
+//! its gradients; at 64 units that overhead is most of the time. Here candle sees one node: the op keeps the
+//! hidden activations its forward computed for its own backward, computes only the gradients something
+//! tracks, and each thread runs its members end to end (forward, then backward through all layers).
+//!
+//! Shapes: x (batch, inputs) is shared by the members (the critics all see concat(s, a)); `params` is
+//! (members, per_member), each row one member's layers `[W1 (in x h1), b1, W2 (h1 x h2), b2, ...]`, W stored
+//! (in, out); the output is (members, batch, outputs).
+
+mod linear;
+
+pub use linear::EnsembleLinear;
+
+use crate::nn::{f32_slice, matmul, with_f32, Mlp, PARALLEL_MIN_UNITS};
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor, Var};
+use rand_chacha::ChaCha8Rng;
+use std::sync::Mutex;
+
+pub struct EnsembleMlp {
+    /// Layer widths, inputs first: [in, h1, h2, out] for two hidden layers.
+    pub sizes: Vec<usize>,
+    /// Run half of the members on a second thread.
+    pub parallel: bool,
+    /// The forward's hidden activations (after ReLU), per member, for the backward.
+    hidden: Mutex<Vec<f32>>,
+}
+
+impl EnsembleMlp {
+    pub fn new(sizes: &[usize], parallel: bool) -> EnsembleMlp {
+        EnsembleMlp {
+            sizes: sizes.to_vec(),
+            parallel,
+            hidden: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Parameters of one member: every layer's weights and biases.
+    pub fn per_member(sizes: &[usize]) -> usize {
+        sizes.windows(2).map(|p| p[0] * p[1] + p[1]).sum()
+    }
+
+    /// Offsets of each layer's (W, b) within a member's row.
+    fn layer_offsets(&self) -> Vec<(usize, usize)> {
+        let mut offset = 0;
+        self.sizes
+            .windows(2)
+            .map(|p| {
+                let w = offset;
+                offset += p[0] * p[1];
+                let b = offset;
+                offset += p[1];
+                (w, b)
+            })
+            .collect()
+    }
+
+    /// Hidden activations one member keeps for a batch of `batch` rows.
+    fn hidden_per_member(&self, batch: usize) -> usize {
+        batch * self.sizes[1..self.sizes.len() - 1].iter().sum::<usize>()
+    }
+
+    fn check(&self, x: &[usize], params: &[usize]) -> candle_core::Result<(usize, usize)> {
+        match (x, params) {
+            ([batch, inputs], [members, row])
+                if *inputs == self.sizes[0] && *row == Self::per_member(&self.sizes) =>
+            {
+                Ok((*batch, *members))
+            }
+            _ => candle_core::bail!(
+                "ensemble-mlp: x {x:?} and params {params:?} do not fit layers {:?}",
+                self.sizes
+            ),
+        }
+    }
+}
+
+/// Splits `members` into the two halves' ranges (all on the first when not parallel) and runs
+/// `work(range, slices of each of outs for that range)` for each half, the second on its own thread.
+fn split_members<R: Send>(
+    members: usize,
+    parallel: bool,
+    outs: Vec<(&mut [f32], usize)>,
+    work: impl Fn(std::ops::Range<usize>, Vec<&mut [f32]>) -> R + Sync,
+) -> Vec<R> {
+    let half = if parallel && members > 1 {
+        members / 2
+    } else {
+        members
+    };
+    let (mut first, mut second) = (Vec::new(), Vec::new());
+    for (out, per_member) in outs {
+        let (a, b) = out.split_at_mut(half * per_member);
+        first.push(a);
+        second.push(b);
+    }
+    if half == members {
+        return vec![work(0..members, first)];
+    }
+    std::thread::scope(|scope| {
+        let work = &work;
+        let other = scope.spawn(move || work(half..members, second));
+        let mine = work(0..half, first);
+        vec![mine, other.join().expect("ensemble thread panicked")]
+    })
+}
+
+impl CustomOp2 for EnsembleMlp {
+    fn name(&self) -> &'static str {
+        "ensemble-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        params: &CpuStorage,
+        pl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (batch, members) = self.check(xl.dims(), pl.dims())?;
+        let (x, params) = (f32_slice(self.name(), x, xl)?, f32_slice(self.name(), params, pl)?);
+        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
+        let offsets = self.layer_offsets();
+        let kept = self.hidden_per_member(batch);
+        let mut y = vec![0.0f32; members * batch * outputs];
+        let mut hidden = vec![0.0f32; members * kept];
+        split_members(
+            members,
+            self.parallel,
+            vec![(&mut y, batch * outputs), (&mut hidden, kept)],
+            |range, mut outs| {
+                let hidden_part = outs.pop().unwrap();
+                let y_part = outs.pop().unwrap();
+                let members_here = y_part
+                    .chunks_exact_mut(batch * outputs)
+                    .zip(hidden_part.chunks_exact_mut(kept));
+                for (e, (y_e, hidden_e)) in range.zip(members_here) {
+                    let p = &params[e * row..(e + 1) * row];
+                    let (mut y_e, mut hidden_rest) = (Some(y_e), hidden_e);
+                    let mut input: &[f32] = x;
+                    for (l, pair) in self.sizes.windows(2).enumerate() {
+                        let (fan_in, fan_out) = (pair[0], pair[1]);
+                        let last = l + 2 == self.sizes.len();
+                        // Hidden layers write into the kept activations, the last one into y.
+                        let out: &mut [f32] = if last {
+                            y_e.take().expect("one last layer")
+                        } else {
+                            let (this, rest) =
+                                std::mem::take(&mut hidden_rest).split_at_mut(batch * fan_out);
+                            hidden_rest = rest;
+                            this
+                        };
+                        let (w, b) = offsets[l];
+                        for r in out.chunks_exact_mut(fan_out) {
+                            r.copy_from_slice(&p[b..b + fan_out]);
+                        }
+                        matmul(
+                            (batch, fan_out, fan_in),
+                            out,
+                            true,
+                            input,
+                            (fan_in as isize, 1),
+                            &p[w..w + fan_in * fan_out],
+                            (fan_out as isize, 1),
+                        );
+                        if !last {
+                            for v in out.iter_mut() {
+                                *v = v.max(0.0);
+                            }
+                        }
+                        input = out;
+                    }
+                }
+            },
+        );
+        *self.hidden.lock().expect("ensemble-mlp cache") = hidden;
+        Ok((CpuStorage::F32(y), Shape::from((members, batch, outputs))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (batch, members) = self.check(x.dims(), params.dims())?;
+        let (want_dx, want_dparams) = (x.track_op(), params.track_op());
+        if !want_dx && !want_dparams {
+            return Ok((None, None));
+        }
+        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
+        let inputs = self.sizes[0];
+        let widest = *self.sizes.iter().max().unwrap();
+        let offsets = self.layer_offsets();
+        let kept = self.hidden_per_member(batch);
+        let guard = self.hidden.lock().expect("ensemble-mlp cache");
+        let hidden: &[f32] = &guard;
+        let mut dparams = vec![0.0f32; if want_dparams { members * row } else { 0 }];
+        let dparams_row = if want_dparams { row } else { 0 };
+        let op = self.name();
+        let dxs = with_f32(op, x, |x_data| {
+            with_f32(op, params, |p_data| {
+                with_f32(op, dy, |dy_data| {
+                    Ok(split_members(
+                        members,
+                        self.parallel,
+                        vec![(&mut dparams, dparams_row)],
+                        |range, mut outs| {
+                            let dparams_part = outs.pop().unwrap();
+                            let mut dx = vec![0.0f32; if want_dx { batch * inputs } else { 0 }];
+                            let (mut grad, mut next_grad) =
+                                (vec![0.0f32; batch * widest], vec![0.0f32; batch * widest]);
+                            for (i, e) in range.clone().enumerate() {
+                                let p = &p_data[e * row..(e + 1) * row];
+                                let h = &hidden[e * kept..(e + 1) * kept];
+                                // The input of each layer: x, then the kept hidden activations.
+                                let mut layer_inputs: Vec<&[f32]> = vec![x_data];
+                                let mut start = 0;
+                                for &width in &self.sizes[1..self.sizes.len() - 1] {
+                                    layer_inputs.push(&h[start..start + batch * width]);
+                                    start += batch * width;
+                                }
+                                grad[..batch * outputs].copy_from_slice(
+                                    &dy_data[e * batch * outputs..(e + 1) * batch * outputs],
+                                );
+                                for l in (0..self.sizes.len() - 1).rev() {
+                                    let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+                                    let (w, b) = offsets[l];
+                                    let g = &grad[..batch * fan_out];
+                                    let a = layer_inputs[l];
+                                    if want_dparams {
+                                        let dp = &mut dparams_part[i * row..(i + 1) * row];
+                                        // dW = a^T g, db = column sums of g
+                                        matmul(
+                                            (fan_in, fan_out, batch),
+                                            &mut dp[w..w + fan_in * fan_out],
+                                            false,
+                                            a,
+                                            (1, fan_in as isize),
+                                            g,
+                                            (fan_out as isize, 1),
+                                        );
+                                        let db = &mut dp[b..b + fan_out];
+                                        for r in g.chunks_exact(fan_out) {
+                                            for (s, v) in db.iter_mut().zip(r) {
+                                                *s += v;
+                                            }
+                                        }
+                                    }
+                                    let w_t = (1, fan_out as isize);
+                                    let weights = &p[w..w + fan_in * fan_out];
+                                    if l == 0 {
+                                        if want_dx {
+                                            // dx += g W^T, summed over the members sharing x
+                                            matmul(
+                                                (batch, fan_in, fan_out),
+                                                &mut dx,
+                                                true,
+                                                g,
+                                                (fan_out as isize, 1),
+                                                weights,
+                                                w_t,
+                                            );
+                                        }
+                                        break;
+                                    }
+                                    // Back through the layer, then through the ReLU that made `a`.
+                                    let below = &mut next_grad[..batch * fan_in];
+                                    matmul(
+                                        (batch, fan_in, fan_out),
+                                        below,
+                                        false,
+                                        g,
+                                        (fan_out as isize, 1),
+                                        weights,
+                                        w_t,
+                                    );
+                                    for (d, &v) in below.iter_mut().zip(a) {
+                                        *d = if v > 0.0 { *d } else { 0.0 };
+                                    }
+                                    std::mem::swap(&mut grad, &mut next_grad);
+                                }
+                            }
+                            dx
+                        },
+                    ))
+                })
+            })
+        })?;
+        let dx = if want_dx {
+            let mut parts = dxs.into_iter();
+            let mut dx = parts.next().unwrap();
+            for part in parts {
+                for (a, b) in dx.iter_mut().zip(&part) {
+                    *a += b;
+                }
+            }
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?)
+        } else {
+            None
+        };
+        let dparams = if want_dparams {
+            Some(Tensor::from_vec(dparams, params.shape(), params.device())?)
+        } else {
+            None
+        };
+        Ok((dx, dparams))
+    }
+}
+
+/// The weights of an [`EnsembleMlp`]: `members` independent ReLU MLPs of the same widths, in one
+/// (members, per-member) variable, each row one member's layers `[W1, b1, W2, b2, ...]` (W stored (in, out)).
+pub struct Ensemble {
+    pub params: Var,
+    sizes: Vec<usize>,
+    /// Wide members run in two halves on two threads.
+    parallel: bool,
+}
+
+impl Ensemble {
+    /// Each member initialised as its own PyTorch-default MLP of widths `sizes` (inputs first), member after
+    /// member.
+    pub fn pytorch_default(
+        members: usize,
+        sizes: &[usize],
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<Ensemble> {
+        let mut rows = Vec::with_capacity(members);
+        for _ in 0..members {
+            let net = Mlp::pytorch_default(sizes, crate::nn::Activation::Relu, rng)?;
+            let parts = net
+                .layers
+                .iter()
+                .flat_map(|l| [l.weight.flatten_all(), l.bias.flatten_all()])
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            rows.push(Tensor::cat(&parts, 0)?);
+        }
+        Ok(Ensemble {
+            params: Var::from_tensor(&Tensor::stack(&rows, 0)?)?,
+            sizes: sizes.to_vec(),
+            parallel: sizes[1] >= PARALLEL_MIN_UNITS,
+        })
+    }
+
+    pub fn members(&self) -> usize {
+        self.params.dim(0).expect("a (members, per-member) variable")
+    }
+
+    fn run(&self, params: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.apply_op2(params, EnsembleMlp::new(&self.sizes, self.parallel))
+    }
+
+    /// Every member's outputs for the shared input `x` (batch, inputs): (members, batch, outputs).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run(self.params.as_tensor(), x)
+    }
+
+    /// The outputs with the weights cut from the graph: gradients reach `x` only (a policy loss).
+    pub fn forward_frozen(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run(&self.params.as_tensor().detach(), x)
+    }
+
+    /// The outputs of the `chosen` members only, (chosen, batch, outputs), without weight gradients.
+    pub fn forward_members(&self, x: &Tensor, chosen: &[u32]) -> candle_core::Result<Tensor> {
+        let index = Tensor::from_slice(chosen, chosen.len(), x.device())?;
+        let params = self.params.as_tensor().detach().index_select(&index, 0)?;
+        self.run(&params, x)
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        vec![self.params.clone()]
+    }
+
+    /// A copy whose weights are a separate variable (the target critics).
+    pub fn duplicate(&self) -> candle_core::Result<Ensemble> {
+        Ok(Ensemble {
+            params: Var::from_tensor(&self.params.as_tensor().copy()?)?,
+            sizes: self.sizes.clone(),
+            parallel: self.parallel,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::testing::{close as close_within, values};
+    use candle_core::{Device, D};
+
+    fn close(a: &Tensor, b: &Tensor) -> bool {
+        close_within(a, b, 1e-4)
+    }
+
+    /// The same ensemble in candle's own ops: per member, per layer, matmul + bias (+ ReLU).
+    fn reference(x: &Tensor, params: &Tensor, sizes: &[usize]) -> Tensor {
+        let members = params.dim(0).unwrap();
+        let outs: Vec<Tensor> = (0..members)
+            .map(|e| {
+                let row = params.get(e).unwrap();
+                let (mut h, mut offset) = (x.clone(), 0);
+                for (l, pair) in sizes.windows(2).enumerate() {
+                    let w = row
+                        .narrow(0, offset, pair[0] * pair[1])
+                        .unwrap()
+                        .reshape((pair[0], pair[1]))
+                        .unwrap();
+                    offset += pair[0] * pair[1];
+                    let b = row.narrow(0, offset, pair[1]).unwrap();
+                    offset += pair[1];
+                    h = h.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+                    if l + 2 < sizes.len() {
+                        h = h.relu().unwrap();
+                    }
+                }
+                h
+            })
+            .collect();
+        Tensor::stack(&outs, 0).unwrap()
+    }
+
+    /// Forward and both gradients agree with candle's own ops, on one thread and on two, and frozen
+    /// parameters get no gradient.
+    #[test]
+    fn ensemble_mlp_matches_candles_own_ops() {
+        let device = Device::Cpu;
+        let (sizes, members, batch) = ([4, 6, 5, 2], 3, 7);
+        let row = EnsembleMlp::per_member(&sizes);
+        let x = Var::from_tensor(
+            &Tensor::from_vec(values(batch * 4, 0.3), (batch, 4), &device).unwrap(),
+        )
+        .unwrap();
+        let params = Var::from_tensor(
+            &Tensor::from_vec(values(members * row, 0.1), (members, row), &device).unwrap(),
+        )
+        .unwrap();
+        let weights = Tensor::from_vec(
+            values(members * batch * 2, 0.2),
+            (members, batch, 2),
+            &device,
+        )
+        .unwrap();
+        let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
+        let expected = reference(x.as_tensor(), params.as_tensor(), &sizes);
+        let expected_grads = loss(&expected).backward().unwrap();
+        for parallel in [false, true] {
+            let ours = x
+                .as_tensor()
+                .apply_op2(params.as_tensor(), EnsembleMlp::new(&sizes, parallel))
+                .unwrap();
+            assert!(close(&ours, &expected), "forward, parallel {parallel}");
+            let grads = loss(&ours).backward().unwrap();
+            for v in [&x, &params] {
+                assert!(
+                    close(grads.get(v).unwrap(), expected_grads.get(v).unwrap()),
+                    "gradient of {:?}, parallel {parallel}",
+                    v.dims()
+                );
+            }
+        }
+        let frozen = x
+            .as_tensor()
+            .apply_op2(
+                &params.as_tensor().detach(),
+                EnsembleMlp::new(&sizes, false),
+            )
+            .unwrap();
+        let grads = frozen
+            .sum(D::Minus1)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(grads.get(&params).is_none() && grads.get(&x).is_some());
+    }
+
+    #[test]
+    fn rejects_shapes_that_do_not_fit() {
+        let device = Device::Cpu;
+        let x = Tensor::zeros((5, 3), candle_core::DType::F32, &device).unwrap();
+        let params = Tensor::zeros((2, 10), candle_core::DType::F32, &device).unwrap();
+        let error = x
+            .apply_op2(&params, EnsembleMlp::new(&[4, 6, 1], false))
+            .unwrap_err();
+        assert!(error.to_string().contains("do not fit"), "{error}");
+    }
+}

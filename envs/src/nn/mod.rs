@@ -1,0 +1,164 @@
+//! The neural-network pieces every algorithm crate builds on, each written once (feature `nn`, on by
+//! default): candle custom ops with hand-written backward passes, the layers and networks made of them,
+//! Adam, Polyak averaging and the initialisers.
+//!
+//! Why custom ops at all: candle's autograd computes gradients nobody asked for (the input gradient of a
+//! first layer), zero-fills and adds every accumulated gradient, and reduces biases slowly; the scalar
+//! `tanhf`/`expf` of its unary ops do not vectorise. Each op here computes only the gradients some tensor
+//! tracks, in one pass over memory where it can, and is checked against candle's own ops in its tests.
+//!
+//! - [`linear`]: `y = x W + b` ([`FusedLinear`]), the [`Linear`] layer and the [`Mlp`].
+//! - [`ensemble`]: a whole critic ensemble as one op ([`EnsembleMlp`]), one layer of it ([`EnsembleLinear`]).
+//! - [`activations`]: tanh, exp and ELU with vectorised approximations; LayerNorm + tanh; dropout + LayerNorm.
+//! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames.
+//! - [`optimizer`]: [`Adam`] (optionally behind global-norm clipping), [`polyak_update`], [`copy_vars`].
+//! - [`init`]: PyTorch's default uniform init, orthogonal matrices, variance scaling.
+//! - [`policies`]: the two policy families the algorithms share: SAC's tanh-squashed Gaussian with its
+//!   learned temperature, and the on-policy Gaussian/categorical policy with its value critic.
+
+pub mod activations;
+pub mod cnn;
+pub mod ensemble;
+pub mod init;
+pub mod linear;
+pub mod optimizer;
+pub mod policies;
+
+pub use activations::{DropoutLayerNorm, Elu, Exp, LayerNormTanh, Tanh};
+pub use cnn::{NatureCnn, Torso};
+pub use ensemble::{Ensemble, EnsembleLinear, EnsembleMlp};
+pub use linear::{Activation, FusedLinear, Linear, Mlp};
+pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};
+pub use policies::{
+    ActingSample, Evaluation, PolicyHead, SquashedGaussianPolicy, SquashedSample, StochasticPolicy,
+    Temperature, TemperatureStep, ValueCritic,
+};
+
+use candle_core::{CpuStorage, Device, Layout, Storage, Tensor};
+use gemm::Parallelism;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// log(2 pi) / 2, the constant of every Gaussian log-density.
+pub const HALF_LOG_TWO_PI: f64 = 0.918_938_533_204_672_7;
+
+/// Layers at least this wide split their work over two threads (critic ensembles, SAC's two critics).
+/// Measured: below it, handing work to a thread costs more than it saves (BENCHMARKS.md).
+pub const PARALLEL_MIN_UNITS: usize = 128;
+
+/// An (rows, cols) f32 tensor of a flat row-major slice (one row per observation, action, ...).
+pub fn batch(values: &[f32], cols: usize) -> candle_core::Result<Tensor> {
+    Tensor::from_slice(values, (values.len() / cols.max(1), cols), &Device::Cpu)
+}
+
+/// A (rows, cols) tensor of standard normal noise, drawn from the run's seeded generator (candle's own
+/// CPU generator cannot be seeded).
+pub fn standard_normal(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Tensor> {
+    let values: Vec<f32> = (0..rows * cols).map(|_| rng.sample(StandardNormal)).collect();
+    Tensor::from_vec(values, (rows, cols), &Device::Cpu)
+}
+
+/// The contiguous f32 values of a custom op's operand, or an error naming the op.
+pub(crate) fn f32_slice<'a>(
+    op: &str,
+    storage: &'a CpuStorage,
+    layout: &Layout,
+) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
+        _ => candle_core::bail!("{op}: needs contiguous f32 tensors"),
+    }
+}
+
+/// The mutable contiguous f32 values of an in-place op's target.
+pub(crate) fn f32_slice_mut<'a>(
+    op: &str,
+    storage: &'a mut CpuStorage,
+    layout: &Layout,
+) -> candle_core::Result<&'a mut [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&mut data[start..end]),
+        _ => candle_core::bail!("{op}: needs contiguous f32 tensors"),
+    }
+}
+
+/// Runs `f` on a tensor's contiguous f32 values, borrowed in place (copied only if not contiguous).
+pub(crate) fn with_f32<R>(
+    op: &str,
+    tensor: &Tensor,
+    f: impl FnOnce(&[f32]) -> candle_core::Result<R>,
+) -> candle_core::Result<R> {
+    let tensor = tensor.contiguous()?;
+    let (storage, layout) = tensor.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(cpu) => f(f32_slice(op, cpu, layout)?),
+        _ => candle_core::bail!("{op} runs on the CPU only"),
+    }
+}
+
+/// `dst (m x n) = [dst +] lhs (m x k) * rhs (k x n)`, each operand given by its row and column strides, so
+/// a transpose is a swap of strides rather than a copy.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (isize, isize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (isize, isize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= m * n);
+    if k > 0 {
+        assert!(lhs.len() as isize > (m as isize - 1) * lhs_rs + (k as isize - 1) * lhs_cs);
+        assert!(rhs.len() as isize > (k as isize - 1) * rhs_rs + (n as isize - 1) * rhs_cs);
+    }
+    // SAFETY: the asserts above keep every index the strides describe inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs,
+            lhs_rs,
+            rhs.as_ptr(),
+            rhs_cs,
+            rhs_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+/// Test helpers shared by the ops' checks against candle's own ops.
+#[cfg(test)]
+pub(crate) mod testing {
+    use candle_core::Tensor;
+
+    /// Deterministic values in [-8, 8] * scale, varied enough to catch index mistakes.
+    pub fn values(n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * scale).collect()
+    }
+
+    /// Same shape and every element within `tolerance`.
+    pub fn close(a: &Tensor, b: &Tensor, tolerance: f32) -> bool {
+        let (a, b) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| (x - y).abs() < tolerance)
+    }
+}

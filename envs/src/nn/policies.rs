@@ -1,0 +1,428 @@
+//! The policies several algorithms share, so each is written (and tested) once:
+//!
+//! - [`SquashedGaussianPolicy`] and [`Temperature`]: SAC's tanh-squashed Gaussian and its learned entropy
+//!   coefficient, used as they are by SAC, TQC, REDQ, DroQ and AQE (the algorithms differ in their critics).
+//! - [`StochasticPolicy`] and [`ValueCritic`]: the on-policy actor and critic of RL-X's PPO and ESPO, a
+//!   Gaussian with a state-independent log standard deviation or a categorical policy, each with its own
+//!   network (RL-X's PPO shares nothing between the two).
+
+use super::{batch, standard_normal, Activation, Adam, Linear, Mlp, Torso, HALF_LOG_TWO_PI};
+use anyhow::Result;
+use candle_core::{Device, Tensor, Var, D};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// SAC's policy: a ReLU trunk, then a mean head and a log-std head; actions are tanh(mean + std noise).
+pub struct SquashedGaussianPolicy {
+    pub trunk: Mlp,
+    pub mean: Linear,
+    pub log_std: Linear,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    action_dim: usize,
+}
+
+/// A batch of actions drawn by a [`SquashedGaussianPolicy`].
+pub struct SquashedSample {
+    /// tanh-squashed actions in [-1, 1], (batch, action_dim).
+    pub action: Tensor,
+    /// log pi(action | obs) with the tanh correction, (batch,).
+    pub log_prob: Tensor,
+}
+
+impl SquashedGaussianPolicy {
+    /// Two hidden layers of `hidden` units, PyTorch's default init (trunk, then the mean and log-std heads).
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        hidden: usize,
+        (log_std_min, log_std_max): (f64, f64),
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<SquashedGaussianPolicy> {
+        Ok(SquashedGaussianPolicy {
+            trunk: Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, rng)?,
+            mean: Linear::pytorch_default(hidden, action_dim, rng)?,
+            log_std: Linear::pytorch_default(hidden, action_dim, rng)?,
+            log_std_min,
+            log_std_max,
+            action_dim,
+        })
+    }
+
+    /// Mean and clipped log standard deviation of the Gaussian before the squash.
+    fn gaussian(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let h = self.trunk.forward(obs)?.relu()?;
+        let mean = self.mean.forward(&h)?;
+        let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
+        Ok((mean, log_std))
+    }
+
+    /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
+    pub fn noise(&self, rows: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Tensor> {
+        standard_normal(rows, self.action_dim, rng)
+    }
+
+    /// Reparameterised sample u = mean + std * noise, action = tanh(u), with
+    /// log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2 + 1e-6)] (SAC paper, appendix C).
+    pub fn sample(&self, obs: &Tensor, noise: &Tensor) -> candle_core::Result<SquashedSample> {
+        let (mean, log_std) = self.gaussian(obs)?;
+        let u = (&mean + log_std.exp()?.mul(noise)?)?;
+        let action = u.tanh()?;
+        // log N(u; mean, std) = -noise^2 / 2 - log std - log(2 pi) / 2
+        let gaussian_log_prob = ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
+        // log(1 - a^2 + 1e-6), the tanh's change of variables (1e-6 keeps it finite at |a| = 1)
+        let squash_correction = action.sqr()?.affine(-1.0, 1.0 + 1e-6)?.log()?;
+        let log_prob = (gaussian_log_prob - squash_correction)?.sum(D::Minus1)?;
+        Ok(SquashedSample { action, log_prob })
+    }
+
+    /// A fresh sample for each row of `obs` (rows, obs_dim): noise drawn here, from `rng`.
+    pub fn sample_fresh(&self, obs: &Tensor, rng: &mut ChaCha8Rng) -> candle_core::Result<SquashedSample> {
+        self.sample(obs, &self.noise(obs.dim(0)?, rng)?)
+    }
+
+    /// Exploration: actions in [-1, 1] sampled for each row of the flat `observations`.
+    pub fn act(&self, observations: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
+        let obs = batch(observations, obs_dim)?;
+        Ok(self.sample_fresh(&obs, rng)?.action.flatten_all()?.to_vec1()?)
+    }
+
+    /// Evaluation: the deterministic action tanh(mean) for each row.
+    pub fn act_deterministic(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
+        let obs = batch(observations, obs_dim)?;
+        Ok(self.gaussian(&obs)?.0.tanh()?.flatten_all()?.to_vec1()?)
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        let mut vars = self.trunk.vars();
+        vars.extend(self.mean.vars());
+        vars.extend(self.log_std.vars());
+        vars
+    }
+}
+
+/// SAC's learned temperature alpha (the entropy coefficient, section 5 of "Soft Actor-Critic Algorithms and
+/// Applications"), tuned so the policy's entropy tracks `target_entropy`.
+pub struct Temperature {
+    /// log(alpha): learned in log space so alpha = exp(log_alpha) stays positive. Starts at 0 (alpha 1),
+    /// as in RL-X.
+    pub log_alpha: Var,
+    pub optimizer: Adam,
+    pub target_entropy: f64,
+}
+
+/// What one temperature step logs.
+pub struct TemperatureStep {
+    /// `loss/entropy_loss`
+    pub loss: f64,
+    /// `entropy/entropy`: -log pi of the policy's actions, the entropy estimate alpha steers.
+    pub entropy: f64,
+    /// `gradients/entropy_grad_norm`
+    pub grad_norm: f64,
+}
+
+impl Temperature {
+    pub fn new(target_entropy: f64, learning_rate: f64) -> candle_core::Result<Temperature> {
+        let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu)?)?;
+        Ok(Temperature {
+            optimizer: Adam::new(vec![log_alpha.clone()], learning_rate),
+            log_alpha,
+            target_entropy,
+        })
+    }
+
+    /// alpha = exp(log_alpha).
+    pub fn alpha(&self) -> candle_core::Result<f64> {
+        Ok(self.log_alpha.as_tensor().exp()?.squeeze(0)?.to_scalar::<f32>()? as f64)
+    }
+
+    /// One step on alpha (-log pi - target entropy) for the `log_prob` of fresh policy actions: the loss
+    /// raises alpha while the entropy is below its target and lowers it above.
+    pub fn update(&mut self, log_prob: &Tensor) -> Result<TemperatureStep> {
+        let log_prob = log_prob.detach();
+        let entropy_gap = log_prob.neg()?.affine(1.0, -self.target_entropy)?;
+        let loss = self.log_alpha.as_tensor().exp()?.broadcast_mul(&entropy_gap)?.mean_all()?;
+        let grad_norm = self.optimizer.minimize(&loss)?;
+        Ok(TemperatureStep {
+            loss: loss.to_scalar::<f32>()? as f64,
+            entropy: -(log_prob.mean_all()?.to_scalar::<f32>()? as f64),
+            grad_norm,
+        })
+    }
+}
+
+/// The action distribution a [`StochasticPolicy`]'s network parameterises.
+pub enum PolicyHead {
+    /// Diagonal Gaussian with a state-independent, learned log standard deviation.
+    Gaussian { log_std: Var },
+    /// Categorical over the network's outputs (logits).
+    Categorical,
+}
+
+/// pi(a | s) of RL-X's PPO: a network whose outputs are the Gaussian's mean or the categorical logits.
+pub struct StochasticPolicy {
+    pub net: Torso,
+    pub head: PolicyHead,
+    pub action_dim: usize,
+}
+
+/// Log-probabilities and entropies of a batch of actions under the current policy, in the graph.
+pub struct Evaluation {
+    /// (batch,)
+    pub log_prob: Tensor,
+    /// (batch,) for categorical policies, (1,) for Gaussian ones (the entropy does not depend on the state).
+    pub entropy: Tensor,
+}
+
+/// Actions for one vector step, as a rollout stores them.
+pub struct ActingSample {
+    /// Raw Gaussian samples (before clipping to the action space), or action indices.
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+}
+
+impl StochasticPolicy {
+    /// A categorical policy over `action_dim` actions if `discrete`, else a Gaussian over `action_dim`
+    /// dimensions with standard deviation `std_dev` at the start. `image`: (channels, height, width) of image
+    /// observations, which get the Nature CNN.
+    pub fn new(
+        (obs_dim, image): (usize, Option<[usize; 3]>),
+        (action_dim, discrete): (usize, bool),
+        hidden: usize,
+        std_dev: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<StochasticPolicy> {
+        // Output gain 0.01: the first actions are near the mean (or uniform), whatever the observation.
+        let net = Torso::orthogonal(obs_dim, image, hidden, action_dim, 0.01, rng)?;
+        let head = match discrete {
+            true => PolicyHead::Categorical,
+            false => {
+                let log_std = vec![std_dev.ln() as f32; action_dim];
+                PolicyHead::Gaussian {
+                    log_std: Var::from_tensor(&Tensor::from_vec(log_std, action_dim, &Device::Cpu)?)?,
+                }
+            }
+        };
+        Ok(StochasticPolicy { net, head, action_dim })
+    }
+
+    pub fn is_discrete(&self) -> bool {
+        matches!(self.head, PolicyHead::Categorical)
+    }
+
+    /// The network's outputs (means or logits) outside the graph, as a flat row-major vector.
+    pub fn outputs(&self, obs: &Tensor) -> candle_core::Result<Vec<f32>> {
+        self.net.apply(obs, true)?.flatten_all()?.to_vec1()
+    }
+
+    /// The current standard deviations (Gaussian), or an empty vector.
+    pub fn std_devs(&self) -> candle_core::Result<Vec<f32>> {
+        match &self.head {
+            PolicyHead::Gaussian { log_std } => log_std.as_tensor().exp()?.to_vec1(),
+            PolicyHead::Categorical => Ok(Vec::new()),
+        }
+    }
+
+    /// Samples one action per row of the flat `observations`, with its log-probability.
+    pub fn act(&self, observations: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<ActingSample> {
+        let outputs = self.outputs(&batch(observations, obs_dim)?)?;
+        let dim = self.action_dim;
+        let rows = observations.len() / obs_dim;
+        let (mut actions, mut log_probs) = (Vec::with_capacity(rows * dim), Vec::with_capacity(rows));
+        match &self.head {
+            PolicyHead::Gaussian { .. } => {
+                let stds = self.std_devs()?;
+                for means in outputs.chunks_exact(dim) {
+                    let mut log_prob = 0.0f64;
+                    for (mean, std) in means.iter().zip(&stds) {
+                        let z: f64 = rng.sample(StandardNormal);
+                        actions.push(mean + std * z as f32);
+                        log_prob += -0.5 * z * z - f64::from(*std).ln() - HALF_LOG_TWO_PI;
+                    }
+                    log_probs.push(log_prob as f32);
+                }
+            }
+            PolicyHead::Categorical => {
+                for logits in outputs.chunks_exact(dim) {
+                    let probs = softmax(logits);
+                    let u: f64 = rng.random();
+                    let mut cumulative = 0.0;
+                    // The last index takes any rounding remainder.
+                    let index = probs
+                        .iter()
+                        .position(|p| {
+                            cumulative += p;
+                            u < cumulative
+                        })
+                        .unwrap_or(dim - 1);
+                    actions.push(index as f32);
+                    log_probs.push(probs[index].ln() as f32);
+                }
+            }
+        }
+        Ok(ActingSample { actions, log_probs })
+    }
+
+    /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.
+    pub fn act_deterministic(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
+        let outputs = self.outputs(&batch(observations, obs_dim)?)?;
+        Ok(match &self.head {
+            PolicyHead::Gaussian { .. } => outputs,
+            PolicyHead::Categorical => outputs.chunks_exact(self.action_dim).map(|l| argmax(l) as f32).collect(),
+        })
+    }
+
+    /// log pi(a|s) and the entropy for stored `actions` (raw Gaussian samples, or one-hot rows of the
+    /// chosen discrete actions), in the graph.
+    pub fn evaluate(&self, obs: &Tensor, actions: &Tensor) -> candle_core::Result<Evaluation> {
+        let outputs = self.net.apply(obs, false)?;
+        match &self.head {
+            PolicyHead::Gaussian { log_std } => {
+                let log_std = log_std.as_tensor();
+                let z = actions.sub(&outputs)?.broadcast_div(&log_std.exp()?)?;
+                // log N(a; mean, std) = -z^2 / 2 - log std - log(2 pi) / 2, summed over dimensions.
+                let log_prob =
+                    ((z.sqr()? * -0.5)?.broadcast_sub(log_std)? - HALF_LOG_TWO_PI)?.sum(D::Minus1)?;
+                let entropy = (log_std + (0.5 + HALF_LOG_TWO_PI))?.sum_keepdim(0)?;
+                Ok(Evaluation { log_prob, entropy })
+            }
+            PolicyHead::Categorical => {
+                // log-softmax with the maximum subtracted (outside the graph) for stability.
+                let max = outputs.max_keepdim(D::Minus1)?.detach();
+                let shifted = outputs.broadcast_sub(&max)?;
+                let log_sum = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
+                let log_probs = shifted.broadcast_sub(&log_sum)?;
+                let log_prob = (&log_probs * actions)?.sum(D::Minus1)?;
+                let entropy = (log_probs.exp()? * &log_probs)?.sum(D::Minus1)?.neg()?;
+                Ok(Evaluation { log_prob, entropy })
+            }
+        }
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        let mut vars = self.net.vars();
+        if let PolicyHead::Gaussian { log_std } = &self.head {
+            vars.push(log_std.clone());
+        }
+        vars
+    }
+}
+
+fn softmax(logits: &[f32]) -> Vec<f64> {
+    let max = logits.iter().fold(f32::NEG_INFINITY, |m, &l| m.max(l));
+    let exps: Vec<f64> = logits.iter().map(|&l| f64::from(l - max).exp()).collect();
+    let sum: f64 = exps.iter().sum();
+    exps.into_iter().map(|e| e / sum).collect()
+}
+
+fn argmax(values: &[f32]) -> usize {
+    values
+        .iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |(best, max), (i, &v)| if v > max { (i, v) } else { (best, max) })
+        .0
+}
+
+/// V(s): a network with one output, with its own torso.
+pub struct ValueCritic {
+    pub net: Torso,
+}
+
+impl ValueCritic {
+    pub fn new(obs_dim: usize, image: Option<[usize; 3]>, hidden: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<ValueCritic> {
+        Ok(ValueCritic { net: Torso::orthogonal(obs_dim, image, hidden, 1, 1.0, rng)? })
+    }
+
+    /// Values in the graph, (batch,).
+    pub fn forward(&self, obs: &Tensor) -> candle_core::Result<Tensor> {
+        self.net.apply(obs, false)?.squeeze(D::Minus1)
+    }
+
+    /// Values outside the graph, one per row of the flat `observations`.
+    pub fn values(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
+        Ok(self.net.apply(&batch(observations, obs_dim)?, true)?.flatten_all()?.to_vec1()?)
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        self.net.vars()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// The Gaussian log-probability and entropy match the closed forms at a hand-checked point.
+    #[test]
+    fn gaussian_log_prob_and_entropy() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let policy = StochasticPolicy::new((2, None), (1, false), 4, 0.5, &mut rng).unwrap();
+        let obs = batch(&[0.3, -0.2], 2).unwrap();
+        let mean = policy.outputs(&obs).unwrap()[0] as f64;
+        let action = mean + 0.5; // one standard deviation away
+        let eval = policy.evaluate(&obs, &batch(&[action as f32], 1).unwrap()).unwrap();
+        let log_prob = eval.log_prob.to_vec1::<f32>().unwrap()[0] as f64;
+        let expected = -0.5 - 0.5f64.ln() - HALF_LOG_TWO_PI;
+        assert!((log_prob - expected).abs() < 1e-5, "{log_prob} vs {expected}");
+        let entropy = eval.entropy.to_vec1::<f32>().unwrap()[0] as f64;
+        assert!((entropy - (0.5 + HALF_LOG_TWO_PI + 0.5f64.ln())).abs() < 1e-5);
+    }
+
+    /// The categorical log-probabilities are normalised and the entropy of the near-uniform initial policy
+    /// is close to log(n); sampled actions are valid indices with their log-probability.
+    #[test]
+    fn categorical_log_probs_sum_to_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let policy = StochasticPolicy::new((3, None), (4, true), 8, 1.0, &mut rng).unwrap();
+        let obs = batch(&[0.1, 0.2, -0.3], 3).unwrap();
+        let mut total = 0.0;
+        for a in 0..4 {
+            let mut one_hot = [0.0f32; 4];
+            one_hot[a] = 1.0;
+            let eval = policy.evaluate(&obs, &batch(&one_hot, 4).unwrap()).unwrap();
+            total += (eval.log_prob.to_vec1::<f32>().unwrap()[0] as f64).exp();
+            let entropy = eval.entropy.to_vec1::<f32>().unwrap()[0] as f64;
+            assert!((entropy - 4f64.ln()).abs() < 1e-3, "{entropy}");
+        }
+        assert!((total - 1.0).abs() < 1e-5, "{total}");
+        let sample = policy.act(&[0.1, 0.2, -0.3], 3, &mut rng).unwrap();
+        assert!(sample.actions[0] >= 0.0 && sample.actions[0] < 4.0 && sample.actions[0].fract() == 0.0);
+        assert!((f64::from(sample.log_probs[0]).exp() - 0.25).abs() < 0.01);
+    }
+
+    /// SAC's log-probability: for noise 0 and a known mean and std, log pi(tanh(mean)) equals
+    /// log N(mean; mean, std) - log(1 - tanh(mean)^2 + 1e-6) computed by hand.
+    #[test]
+    fn squashed_gaussian_log_prob_by_hand() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let policy = SquashedGaussianPolicy::new(3, 2, 8, (-20.0, 2.0), &mut rng).unwrap();
+        let obs = batch(&[0.5, -0.1, 0.2], 3).unwrap();
+        let (mean, log_std) = policy.gaussian(&obs).unwrap();
+        let (mean, log_std): (Vec<f32>, Vec<f32>) =
+            (mean.flatten_all().unwrap().to_vec1().unwrap(), log_std.flatten_all().unwrap().to_vec1().unwrap());
+        let sample = policy.sample(&obs, &Tensor::zeros((1, 2), candle_core::DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let expected: f64 = (0..2)
+            .map(|i| {
+                let a = f64::from(mean[i]).tanh();
+                -f64::from(log_std[i]) - HALF_LOG_TWO_PI - (1.0 - a * a + 1e-6).ln()
+            })
+            .sum();
+        let log_prob = f64::from(sample.log_prob.to_vec1::<f32>().unwrap()[0]);
+        assert!((log_prob - expected).abs() < 1e-5, "{log_prob} vs {expected}");
+        let actions: Vec<f32> = sample.action.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(actions, policy.act_deterministic(&[0.5, -0.1, 0.2], 3).unwrap());
+    }
+
+    /// The temperature's loss is alpha (-log pi - target): at alpha 1 with entropy below the target, a step
+    /// raises alpha.
+    #[test]
+    fn temperature_rises_while_entropy_is_below_target() {
+        let mut temperature = Temperature::new(-1.0, 0.1).unwrap();
+        let log_prob = Tensor::new(&[2.0f32, 4.0], &Device::Cpu).unwrap(); // entropy -3 < -1
+        let step = temperature.update(&log_prob).unwrap();
+        assert!((step.entropy + 3.0).abs() < 1e-6 && (step.loss + 2.0).abs() < 1e-6, "{}", step.loss);
+        assert!(temperature.alpha().unwrap() > 1.0);
+    }
+}
