@@ -1,7 +1,8 @@
 //! Every flag of `sac`: the hyperparameters (RL-X's names and defaults), the environment and the run.
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use envs::logging::RunArgs;
+use envs::run::Mode;
 use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -50,14 +51,6 @@ pub struct Config {
     /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub threads: u64,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Mode {
-    Train,
-    Test,
-    ShowConfig,
 }
 
 /// The algorithm's hyperparameters: what a saved model carries and `--load-model` reapplies.
