@@ -42,10 +42,8 @@ mod atari {
             .replace("@ALE_VERSION_GIT_SHA@", "");
         std::fs::write(out.join("version.hpp"), header).unwrap();
 
-        let mut files = vec![
-            sources.join("ale_interface.cpp"),
-            manifest.join("src/atari/shim.cpp"),
-        ];
+        let mut files =
+            vec![sources.join("ale_interface.cpp"), manifest.join("src/atari/shim.cpp")];
         for dir in ["common", "emucore", "environment", "games"] {
             collect_sources(&sources.join(dir), &mut files);
         }
@@ -71,10 +69,7 @@ mod atari {
         for path in entries {
             if path.is_dir() {
                 collect_sources(&path, files);
-            } else if matches!(
-                path.extension().and_then(|e| e.to_str()),
-                Some("cpp" | "cxx")
-            ) {
+            } else if matches!(path.extension().and_then(|e| e.to_str()), Some("cpp" | "cxx")) {
                 files.push(path);
             }
         }

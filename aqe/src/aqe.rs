@@ -97,26 +97,16 @@ impl Agent {
 
     /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
     fn noise(&self, rows: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> = (0..rows * self.action_dim)
-            .map(|_| rng.sample(StandardNormal))
-            .collect();
-        Ok(Tensor::from_vec(
-            values,
-            (rows, self.action_dim),
-            &self.device,
-        )?)
+        let values: Vec<f32> =
+            (0..rows * self.action_dim).map(|_| rng.sample(StandardNormal)).collect();
+        Ok(Tensor::from_vec(values, (rows, self.action_dim), &self.device)?)
     }
 
     /// Exploration: actions in [-1, 1] sampled from the policy for each of `obs`'s rows.
     pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim, &self.device)?;
         let noise = self.noise(obs.dim(0)?, rng)?;
-        Ok(self
-            .policy
-            .sample(&obs, &noise)?
-            .action
-            .flatten_all()?
-            .to_vec1()?)
+        Ok(self.policy.sample(&obs, &noise)?.action.flatten_all()?.to_vec1()?)
     }
 
     /// Evaluation: the deterministic action tanh(mean) for each row.
@@ -126,20 +116,13 @@ impl Agent {
     }
 
     fn alpha(&self) -> Result<f64> {
-        Ok(self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .squeeze(0)?
-            .to_scalar::<f32>()? as f64)
+        Ok(self.log_alpha.as_tensor().exp()?.squeeze(0)?.to_scalar::<f32>()? as f64)
     }
 
     pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        for optimizer in [
-            &mut self.policy_optimizer,
-            &mut self.critic_optimizer,
-            &mut self.alpha_optimizer,
-        ] {
+        for optimizer in
+            [&mut self.policy_optimizer, &mut self.critic_optimizer, &mut self.alpha_optimizer]
+        {
             optimizer.learning_rate = learning_rate;
         }
     }
@@ -166,9 +149,7 @@ impl Agent {
 
             // Target: y = r + gamma (1 - terminated) (mean of the lowest `kept_q_values` of all target
             // heads' Q'(s', a') - alpha log pi(a'|s')): dropping the highest values curbs overestimation.
-            let next = self
-                .policy
-                .sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
+            let next = self.policy.sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
             let next_action = next.action.detach();
             let next_q = self
                 .target_critics
@@ -187,10 +168,7 @@ impl Agent {
             // Critic loss: the mean over every head of every net of its squared error against the shared
             // target.
             let q = self.critics.forward(&obs, &actions)?; // (nets, batch, heads)
-            let critic_loss = q
-                .broadcast_sub(&target_q.unsqueeze(1)?)?
-                .sqr()?
-                .mean_all()?;
+            let critic_loss = q.broadcast_sub(&target_q.unsqueeze(1)?)?.sqr()?.mean_all()?;
             let grads = critic_loss.backward()?;
             q_loss_sum += f64::from(critic_loss.to_scalar::<f32>()?);
             q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
@@ -212,12 +190,8 @@ impl Agent {
         // Temperature loss: alpha (-log pi - target entropy), raising alpha while entropy is below target.
         let log_prob = sample.log_prob.detach();
         let entropy_gap = log_prob.neg()?.affine(1.0, -self.target_entropy)?;
-        let entropy_loss = self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .broadcast_mul(&entropy_gap)?
-            .mean_all()?;
+        let entropy_loss =
+            self.log_alpha.as_tensor().exp()?.broadcast_mul(&entropy_gap)?.mean_all()?;
         let entropy_grad_norm = self.alpha_optimizer.minimize(&entropy_loss)?;
 
         Ok(UpdateMetrics {

@@ -29,11 +29,7 @@ pub struct ModelInfo {
 fn named_vars(agent: &Agent) -> Vec<(String, Var)> {
     let mut named = Vec::new();
     let mut add = |prefix: &str, vars: Vec<Var>| {
-        named.extend(
-            vars.into_iter()
-                .enumerate()
-                .map(|(i, v)| (format!("{prefix}.{i}"), v)),
-        );
+        named.extend(vars.into_iter().enumerate().map(|(i, v)| (format!("{prefix}.{i}"), v)));
     };
     add("policy", agent.policy.vars());
     add("critics", agent.critics.vars());
@@ -44,10 +40,8 @@ fn named_vars(agent: &Agent) -> Vec<(String, Var)> {
 
 pub fn save(dir: &Path, agent: &Agent, info: &ModelInfo) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tensors: HashMap<String, Tensor> = named_vars(agent)
-        .into_iter()
-        .map(|(name, var)| (name, var.as_tensor().clone()))
-        .collect();
+    let tensors: HashMap<String, Tensor> =
+        named_vars(agent).into_iter().map(|(name, var)| (name, var.as_tensor().clone())).collect();
     // Write to temporary names first: a crash mid-save leaves the previous model intact.
     let weights_tmp = dir.join(format!("{WEIGHTS}.tmp"));
     candle_core::safetensors::save(&tensors, &weights_tmp)
@@ -126,22 +120,14 @@ const REPLAY_BUFFER: &str = "replay_buffer.safetensors";
 
 impl TrainingState {
     pub fn capture(rng: &rand_chacha::ChaCha8Rng) -> ([u8; 32], u64, String) {
-        (
-            rng.get_seed(),
-            rng.get_stream(),
-            rng.get_word_pos().to_string(),
-        )
+        (rng.get_seed(), rng.get_stream(), rng.get_word_pos().to_string())
     }
 
     pub fn rng(&self) -> Result<rand_chacha::ChaCha8Rng> {
         use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::from_seed(self.rng_seed);
         rng.set_stream(self.rng_stream);
-        rng.set_word_pos(
-            self.rng_word_pos
-                .parse()
-                .context("rng_word_pos of the training state")?,
-        );
+        rng.set_word_pos(self.rng_word_pos.parse().context("rng_word_pos of the training state")?);
         Ok(rng)
     }
 }
@@ -166,25 +152,13 @@ pub fn save_latest(
     let device = candle_core::Device::Cpu;
     let mut tensors = HashMap::new();
     for (name, optimizer) in optimizers(agent) {
-        for (i, (m, v)) in optimizer
-            .first_moments
-            .iter()
-            .zip(&optimizer.second_moments)
-            .enumerate()
+        for (i, (m, v)) in optimizer.first_moments.iter().zip(&optimizer.second_moments).enumerate()
         {
-            tensors.insert(
-                format!("{name}.m.{i}"),
-                Tensor::from_slice(m, m.len(), &device)?,
-            );
-            tensors.insert(
-                format!("{name}.v.{i}"),
-                Tensor::from_slice(v, v.len(), &device)?,
-            );
+            tensors.insert(format!("{name}.m.{i}"), Tensor::from_slice(m, m.len(), &device)?);
+            tensors.insert(format!("{name}.v.{i}"), Tensor::from_slice(v, v.len(), &device)?);
         }
     }
-    write_atomically(dir, OPTIMIZER, |path| {
-        Ok(candle_core::safetensors::save(&tensors, path)?)
-    })?;
+    write_atomically(dir, OPTIMIZER, |path| Ok(candle_core::safetensors::save(&tensors, path)?))?;
     if let Some(buffer) = buffer {
         let mut tensors = HashMap::new();
         for array in buffer.to_arrays() {
@@ -261,17 +235,12 @@ pub fn load_latest(
         .with_context(|| format!("reading {}", dir.join(OPTIMIZER).display()))?;
     for ((name, optimizer), steps) in optimizers(agent).into_iter().zip(state.optimizer_steps) {
         optimizer.steps = steps;
-        for (i, (m, v)) in optimizer
-            .first_moments
-            .iter_mut()
-            .zip(&mut optimizer.second_moments)
-            .enumerate()
+        for (i, (m, v)) in
+            optimizer.first_moments.iter_mut().zip(&mut optimizer.second_moments).enumerate()
         {
             for (moment, kind) in [(m, "m"), (v, "v")] {
                 let key = format!("{name}.{kind}.{i}");
-                let Some(tensor) = saved.get(&key) else {
-                    bail!("{OPTIMIZER} has no `{key}`")
-                };
+                let Some(tensor) = saved.get(&key) else { bail!("{OPTIMIZER} has no `{key}`") };
                 let values: Vec<f32> = tensor.to_vec1()?;
                 if values.len() != moment.len() {
                     bail!(

@@ -182,9 +182,7 @@ mod tests {
     fn matches_candles_own_ops() {
         let device = Device::Cpu;
         let values = |n: usize, scale: f32| {
-            (0..n)
-                .map(|i| ((i * 37 % 17) as f32 - 8.0) * scale)
-                .collect::<Vec<_>>()
+            (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * scale).collect::<Vec<_>>()
         };
         let x = Var::from_tensor(&Tensor::from_vec(values(5 * 3, 0.1), (5, 3), &device).unwrap())
             .unwrap();
@@ -193,16 +191,9 @@ mod tests {
         let b = Var::from_tensor(&Tensor::from_vec(values(4, 0.3), 4, &device).unwrap()).unwrap();
         let weights = Tensor::from_vec(values(5 * 4, 0.2), (5, 4), &device).unwrap();
 
-        let fused = x
-            .as_tensor()
-            .apply_op3(w.as_tensor(), b.as_tensor(), FusedLinear)
-            .unwrap();
-        let reference = x
-            .as_tensor()
-            .matmul(w.as_tensor())
-            .unwrap()
-            .broadcast_add(b.as_tensor())
-            .unwrap();
+        let fused = x.as_tensor().apply_op3(w.as_tensor(), b.as_tensor(), FusedLinear).unwrap();
+        let reference =
+            x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
             let (a, b) = (
                 a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
@@ -212,24 +203,12 @@ mod tests {
         };
         assert!(close(&fused, &reference));
 
-        let fused_grads = (fused * &weights)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let reference_grads = (reference * &weights)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let fused_grads = (fused * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let reference_grads =
+            (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
         for var in [&x, &w, &b] {
             assert!(
-                close(
-                    fused_grads.get(var).unwrap(),
-                    reference_grads.get(var).unwrap()
-                ),
+                close(fused_grads.get(var).unwrap(), reference_grads.get(var).unwrap()),
                 "gradient of {:?}",
                 var.dims()
             );
@@ -238,11 +217,7 @@ mod tests {
         // Frozen weights: no weight gradients, input gradient still there.
         let frozen = x
             .as_tensor()
-            .apply_op3(
-                &w.as_tensor().detach(),
-                &b.as_tensor().detach(),
-                FusedLinear,
-            )
+            .apply_op3(&w.as_tensor().detach(), &b.as_tensor().detach(), FusedLinear)
             .unwrap();
         let grads = frozen.sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&w).is_none() && grads.get(&x).is_some());

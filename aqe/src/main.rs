@@ -84,15 +84,9 @@ fn resumed_config(
     let mut config: Config = serde_json::from_value(saved["config"].clone())
         .with_context(|| format!("reading {}", path.display()))?;
     config.hp = checkpoint::merge_hyperparameters(&config.hp, &current.hp, matches)?;
-    let names: Vec<String> = run_dir
-        .iter()
-        .map(|c| c.to_string_lossy().into_owned())
-        .collect();
+    let names: Vec<String> = run_dir.iter().map(|c| c.to_string_lossy().into_owned()).collect();
     let [.., project, exp, run] = names.as_slice() else {
-        bail!(
-            "{} is not of the form <runs>/<project>/<experiment>/<run>",
-            run_dir.display()
-        );
+        bail!("{} is not of the form <runs>/<project>/<experiment>/<run>", run_dir.display());
     };
     config.run.runs_dir = run_dir
         .parent()
@@ -100,11 +94,8 @@ fn resumed_config(
         .and_then(|p| p.parent())
         .unwrap_or(std::path::Path::new("."))
         .to_path_buf();
-    (
-        config.run.project_name,
-        config.run.exp_name,
-        config.run.run_name,
-    ) = (project.clone(), exp.clone(), run.clone());
+    (config.run.project_name, config.run.exp_name, config.run.run_name) =
+        (project.clone(), exp.clone(), run.clone());
     config.resume = Some(run_dir.to_path_buf());
     config.mode = Mode::Train;
     Ok(config)
@@ -165,11 +156,8 @@ fn train(config: &Config) -> Result<()> {
     envs::require_vector_observations(&spec, "aqe")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "aqe")?;
     let bounds = action_bounds(&spec.action_space, &spec.id)?;
-    let (obs_dim, action_dim, nr_envs) = (
-        spec.observation_space.flat_dim(),
-        spec.action_space.flat_dim(),
-        vec_env.nr_envs(),
-    );
+    let (obs_dim, action_dim, nr_envs) =
+        (spec.observation_space.flat_dim(), spec.action_space.flat_dim(), vec_env.nr_envs());
     if hp.batch_size == 0 || hp.buffer_size < hp.batch_size {
         bail!(
             "--buffer-size ({}) must hold at least one batch (--batch-size {})",
@@ -184,10 +172,7 @@ fn train(config: &Config) -> Result<()> {
     // One fresh batch per critic update of an update round.
     let mut batches: Vec<Batch> = (0..hp.q_update_steps).map(|_| Batch::default()).collect();
     let (mut logger, resumed) = match &config.resume {
-        None => (
-            Logger::create(&config.run, config, hp.total_timesteps)?,
-            None,
-        ),
+        None => (Logger::create(&config.run, config, hp.total_timesteps)?, None),
         Some(run_dir) => {
             let state = resume(run_dir, config, &mut agent, &mut buffer)?;
             let logger = Logger::resume(
@@ -205,11 +190,7 @@ fn train(config: &Config) -> Result<()> {
             rng = state.rng()?;
             // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
             vec_env.set_seed(config.seed + state.global_step);
-            (
-                state.global_step,
-                state.nr_updates,
-                state.best_recent_return,
-            )
+            (state.global_step, state.nr_updates, state.best_recent_return)
         }
     };
     let models = logger.run_dir().join("models");
@@ -225,9 +206,8 @@ fn train(config: &Config) -> Result<()> {
     let next_multiple = |frequency: u64| (global_step / frequency.max(1) + 1) * frequency.max(1);
     let mut next_log = next_multiple(hp.logging_frequency);
     let mut next_latest = next_multiple(config.save_latest_frequency);
-    let mut next_eval = u64::try_from(hp.evaluation_frequency)
-        .map(next_multiple)
-        .unwrap_or(u64::MAX);
+    let mut next_eval =
+        u64::try_from(hp.evaluation_frequency).map(next_multiple).unwrap_or(u64::MAX);
     let (mut acting_time, mut optimizing_time) = (0.0, 0.0);
 
     // What a saved model says about itself.
@@ -246,9 +226,7 @@ fn train(config: &Config) -> Result<()> {
         if learning {
             policy_actions = agent.act(&observations, obs_dim, &mut rng)?;
         } else {
-            policy_actions
-                .iter_mut()
-                .for_each(|a| *a = rng.random_range(-1.0..=1.0));
+            policy_actions.iter_mut().for_each(|a| *a = rng.random_range(-1.0..=1.0));
         }
         rescale(&policy_actions, &bounds, &mut env_actions);
         let step = match vec_env.step(&env_actions) {
@@ -370,10 +348,7 @@ fn train(config: &Config) -> Result<()> {
         }
         if global_step >= next_log || global_step >= hp.total_timesteps {
             logger.add("steps/nr_policy_updates", nr_updates as f64);
-            logger.add(
-                "steps/nr_q_updates",
-                (nr_updates * hp.q_update_steps) as f64,
-            );
+            logger.add("steps/nr_q_updates", (nr_updates * hp.q_update_steps) as f64);
             logger.add("time/acting_time", acting_time);
             logger.add("time/optimizing_time", optimizing_time);
             logger.add("lr/learning_rate", agent.policy_optimizer.learning_rate);
@@ -457,10 +432,7 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     let spec = env.spec().clone();
     envs::require_vector_observations(&spec, "aqe")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "aqe")?;
-    let (obs_dim, action_dim) = (
-        spec.observation_space.flat_dim(),
-        spec.action_space.flat_dim(),
-    );
+    let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let agent = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)
         .with_context(|| format!("loading {}", dir.display()))?;

@@ -29,10 +29,7 @@ impl Linear {
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let weight = Tensor::from_vec(uniform(inputs * outputs), (inputs, outputs), device)?;
         let bias = Tensor::from_vec(uniform(outputs), outputs, device)?;
-        Ok(Linear {
-            weight: Var::from_tensor(&weight)?,
-            bias: Var::from_tensor(&bias)?,
-        })
+        Ok(Linear { weight: Var::from_tensor(&weight)?, bias: Var::from_tensor(&bias)? })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -114,10 +111,7 @@ impl Policy {
     fn gaussian(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = self.trunk.forward(obs)?.relu()?;
         let mean = self.mean.forward(&h)?;
-        let log_std = self
-            .log_std
-            .forward(&h)?
-            .clamp(self.log_std_min, self.log_std_max)?;
+        let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))
     }
 
@@ -222,9 +216,5 @@ impl CriticEnsemble {
 
 /// Makes an (rows, cols) f32 tensor from a flat slice.
 pub fn batch(values: &[f32], cols: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        values,
-        (values.len() / cols, cols),
-        device,
-    )?)
+    Ok(Tensor::from_slice(values, (values.len() / cols, cols), device)?)
 }

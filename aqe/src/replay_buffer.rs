@@ -79,11 +79,7 @@ impl ReplayBuffer {
     /// The stored transitions as named (rows, width) arrays, for checkpoints.
     pub fn to_arrays(&self) -> Vec<SavedArray<'_>> {
         let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
-        let array = |name, values, width| SavedArray {
-            name,
-            values,
-            width,
-        };
+        let array = |name, values, width| SavedArray { name, values, width };
         vec![
             array("observations", &self.observations[..n * o], o),
             array("next_observations", &self.next_observations[..n * o], o),
@@ -112,10 +108,7 @@ impl ReplayBuffer {
             };
             let n = values.len() / width.max(1);
             if n > self.capacity || *len.get_or_insert(n) != n {
-                anyhow::bail!(
-                    "saved replay buffer does not fit --buffer-size {}",
-                    self.capacity
-                );
+                anyhow::bail!("saved replay buffer does not fit --buffer-size {}", self.capacity);
             }
             target[..values.len()].copy_from_slice(values);
         }
@@ -134,15 +127,9 @@ impl ReplayBuffer {
         batch.terminations.clear();
         for _ in 0..size {
             let i = rng.random_range(0..self.len);
-            batch
-                .observations
-                .extend_from_slice(&self.observations[i * o..(i + 1) * o]);
-            batch
-                .next_observations
-                .extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
-            batch
-                .actions
-                .extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            batch.observations.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
+            batch.next_observations.extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
+            batch.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             batch.rewards.push(self.rewards[i]);
             batch.terminations.push(self.terminations[i]);
         }

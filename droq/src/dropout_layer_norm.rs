@@ -40,10 +40,7 @@ impl DropoutLayerNorm {
                 next += 1.0;
             }
         }
-        DropoutLayerNorm {
-            dropped,
-            keep_scale: (1.0 / (1.0 - rate)) as f32,
-        }
+        DropoutLayerNorm { dropped, keep_scale: (1.0 / (1.0 - rate)) as f32 }
     }
 
     /// h after dropout, one member-row at a time in `row` (the dropped ones among `offset..offset+units`).
@@ -140,10 +137,7 @@ impl CustomOp3 for DropoutLayerNorm {
             let e = r / batch;
             self.dropped_row(h, r * units, &mut cursor, row);
             normalise(row);
-            let (g, b) = (
-                &scale[e * units..(e + 1) * units],
-                &shift[e * units..(e + 1) * units],
-            );
+            let (g, b) = (&scale[e * units..(e + 1) * units], &shift[e * units..(e + 1) * units]);
             for ((v, g), b) in row.iter_mut().zip(g).zip(b) {
                 *v = (*v * g + b).max(0.0);
             }
@@ -234,9 +228,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     fn values(n: usize, scale: f32, offset: f32) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 37 % 17) as f32 - 8.0) * scale + offset)
-            .collect()
+        (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * scale + offset).collect()
     }
 
     fn close(a: &Tensor, b: &Tensor) -> bool {
@@ -263,12 +255,8 @@ mod tests {
         )
         .unwrap();
         let scale = Var::from_tensor(
-            &Tensor::from_vec(
-                values(members * units, 0.05, 1.0),
-                (members, units),
-                &device,
-            )
-            .unwrap(),
+            &Tensor::from_vec(values(members * units, 0.05, 1.0), (members, units), &device)
+                .unwrap(),
         )
         .unwrap();
         let shift = Var::from_tensor(
@@ -276,10 +264,7 @@ mod tests {
                 .unwrap(),
         )
         .unwrap();
-        let op = DropoutLayerNorm {
-            dropped: vec![1, 9, 10, 30, 47],
-            keep_scale: 1.0 / 0.9,
-        };
+        let op = DropoutLayerNorm { dropped: vec![1, 9, 10, 30, 47], keep_scale: 1.0 / 0.9 };
         let mut mask = vec![op.keep_scale; members * batch * units];
         for &i in &op.dropped {
             mask[i] = 0.0;
@@ -308,16 +293,11 @@ mod tests {
                 .relu()
                 .unwrap()
         };
-        let ours = h
-            .as_tensor()
-            .apply_op3(scale.as_tensor(), shift.as_tensor(), op)
-            .unwrap();
+        let ours = h.as_tensor().apply_op3(scale.as_tensor(), shift.as_tensor(), op).unwrap();
         assert!(close(&ours, &reference));
         let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
-        let (ours_grads, reference_grads) = (
-            loss(ours).backward().unwrap(),
-            loss(reference).backward().unwrap(),
-        );
+        let (ours_grads, reference_grads) =
+            (loss(ours).backward().unwrap(), loss(reference).backward().unwrap());
         for v in [&h, &scale, &shift] {
             assert!(
                 close(ours_grads.get(v).unwrap(), reference_grads.get(v).unwrap()),
@@ -337,8 +317,6 @@ mod tests {
         assert!((rate - 0.01).abs() < 0.0005, "dropped {rate}");
         assert!(mask.dropped.windows(2).all(|w| w[0] < w[1]));
         assert!(*mask.dropped.last().unwrap() < len);
-        assert!(DropoutLayerNorm::sample(len, 0.0, &mut rng)
-            .dropped
-            .is_empty());
+        assert!(DropoutLayerNorm::sample(len, 0.0, &mut rng).dropped.is_empty());
     }
 }

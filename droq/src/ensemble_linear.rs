@@ -157,11 +157,7 @@ impl CustomOp3 for EnsembleLinear {
             for row in y_e.chunks_exact_mut(outputs) {
                 row.copy_from_slice(bias);
             }
-            let x_e = if shared {
-                x
-            } else {
-                &x[e * batch * inputs..(e + 1) * batch * inputs]
-            };
+            let x_e = if shared { x } else { &x[e * batch * inputs..(e + 1) * batch * inputs] };
             let w_e = &w[e * inputs * outputs..(e + 1) * inputs * outputs];
             matmul(
                 (batch, outputs, inputs),
@@ -270,9 +266,7 @@ mod tests {
     use candle_core::{Device, Var, D};
 
     fn values(n: usize, scale: f32) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 37 % 17) as f32 - 8.0) * scale)
-            .collect()
+        (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * scale).collect()
     }
 
     fn close(a: &Tensor, b: &Tensor) -> bool {
@@ -292,11 +286,7 @@ mod tests {
         let var = |n: usize, scale: f32, shape: &[usize]| {
             Var::from_tensor(&Tensor::from_vec(values(n, scale), shape, &device).unwrap()).unwrap()
         };
-        let w = var(
-            members * inputs * outputs,
-            0.05,
-            &[members, inputs, outputs],
-        );
+        let w = var(members * inputs * outputs, 0.05, &[members, inputs, outputs]);
         let b = var(members * outputs, 0.3, &[members, outputs]);
         let weights = Tensor::from_vec(
             values(members * batch * outputs, 0.2),
@@ -309,10 +299,7 @@ mod tests {
         for parallel in [false, true] {
             for x in [&shared, &per_member] {
                 let op = EnsembleLinear { parallel };
-                let ours = x
-                    .as_tensor()
-                    .apply_op3(w.as_tensor(), b.as_tensor(), op)
-                    .unwrap();
+                let ours = x.as_tensor().apply_op3(w.as_tensor(), b.as_tensor(), op).unwrap();
                 let x3 = if x.rank() == 2 {
                     x.as_tensor()
                         .unsqueeze(0)
@@ -351,13 +338,7 @@ mod tests {
                 EnsembleLinear { parallel: false },
             )
             .unwrap();
-        let grads = frozen
-            .sum(D::Minus1)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let grads = frozen.sum(D::Minus1).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&w).is_none() && grads.get(&shared).is_some());
     }
 
@@ -367,9 +348,7 @@ mod tests {
         let x = Tensor::zeros((5, 4), candle_core::DType::F32, &device).unwrap();
         let w = Tensor::zeros((3, 5, 6), candle_core::DType::F32, &device).unwrap();
         let b = Tensor::zeros((3, 6), candle_core::DType::F32, &device).unwrap();
-        let error = x
-            .apply_op3(&w, &b, EnsembleLinear { parallel: false })
-            .unwrap_err();
+        let error = x.apply_op3(&w, &b, EnsembleLinear { parallel: false }).unwrap_err();
         assert!(error.to_string().contains("do not fit"), "{error}");
     }
 }

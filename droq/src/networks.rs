@@ -30,10 +30,7 @@ impl Linear {
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let weight = Tensor::from_vec(uniform(inputs * outputs), (inputs, outputs), device)?;
         let bias = Tensor::from_vec(uniform(outputs), outputs, device)?;
-        Ok(Linear {
-            weight: Var::from_tensor(&weight)?,
-            bias: Var::from_tensor(&bias)?,
-        })
+        Ok(Linear { weight: Var::from_tensor(&weight)?, bias: Var::from_tensor(&bias)? })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -115,10 +112,7 @@ impl Policy {
     fn gaussian(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = self.trunk.forward(obs)?.relu()?;
         let mean = self.mean.forward(&h)?;
-        let log_std = self
-            .log_std
-            .forward(&h)?
-            .clamp(self.log_std_min, self.log_std_max)?;
+        let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))
     }
 
@@ -190,14 +184,10 @@ impl CriticEnsemble {
         device: &Device,
     ) -> Result<CriticEnsemble> {
         let sizes = [obs_dim + action_dim, hidden, hidden, 1];
-        let nets = (0..members)
-            .map(|_| Mlp::new(&sizes, rng, device))
-            .collect::<Result<Vec<_>>>()?;
+        let nets =
+            (0..members).map(|_| Mlp::new(&sizes, rng, device)).collect::<Result<Vec<_>>>()?;
         let stack = |pick: &dyn Fn(&Linear) -> &Var, l: usize| -> Result<Var> {
-            let parts: Vec<&Tensor> = nets
-                .iter()
-                .map(|n| pick(&n.layers[l]).as_tensor())
-                .collect();
+            let parts: Vec<&Tensor> = nets.iter().map(|n| pick(&n.layers[l]).as_tensor()).collect();
             Ok(Var::from_tensor(&Tensor::stack(&parts, 0)?)?)
         };
         let layers = (0..sizes.len() - 1)
@@ -237,9 +227,7 @@ impl CriticEnsemble {
     ) -> Result<Tensor> {
         let mut h = Tensor::cat(&[obs, action], D::Minus1)?;
         for (i, (weight, bias)) in layers.iter().enumerate() {
-            let linear = EnsembleLinear {
-                parallel: self.parallel,
-            };
+            let linear = EnsembleLinear { parallel: self.parallel };
             h = h.apply_op3(weight, bias, linear)?;
             if let Some((scale, shift)) = norms.get(i) {
                 let tail = DropoutLayerNorm::sample(h.elem_count(), self.dropout_rate, rng);
@@ -259,14 +247,8 @@ impl CriticEnsemble {
             }
         };
         (
-            self.layers
-                .iter()
-                .map(|l| pick(&l.weight, &l.bias))
-                .collect(),
-            self.norms
-                .iter()
-                .map(|n| pick(&n.scale, &n.shift))
-                .collect(),
+            self.layers.iter().map(|l| pick(&l.weight, &l.bias)).collect(),
+            self.norms.iter().map(|n| pick(&n.scale, &n.shift)).collect(),
         )
     }
 
@@ -321,22 +303,12 @@ impl CriticEnsemble {
             layers: self
                 .layers
                 .iter()
-                .map(|l| {
-                    Ok(EnsembleLayer {
-                        weight: copy(&l.weight)?,
-                        bias: copy(&l.bias)?,
-                    })
-                })
+                .map(|l| Ok(EnsembleLayer { weight: copy(&l.weight)?, bias: copy(&l.bias)? }))
                 .collect::<Result<_>>()?,
             norms: self
                 .norms
                 .iter()
-                .map(|n| {
-                    Ok(EnsembleNorm {
-                        scale: copy(&n.scale)?,
-                        shift: copy(&n.shift)?,
-                    })
-                })
+                .map(|n| Ok(EnsembleNorm { scale: copy(&n.scale)?, shift: copy(&n.shift)? }))
                 .collect::<Result<_>>()?,
             dropout_rate: self.dropout_rate,
             parallel: self.parallel,
@@ -346,9 +318,5 @@ impl CriticEnsemble {
 
 /// Makes an (rows, cols) f32 tensor from a flat slice.
 pub fn batch(values: &[f32], cols: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        values,
-        (values.len() / cols, cols),
-        device,
-    )?)
+    Ok(Tensor::from_slice(values, (values.len() / cols, cols), device)?)
 }

@@ -15,11 +15,7 @@ fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let xml = args.first().map(String::as_str).unwrap_or("humanoid.xml");
     let frame_skip: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(5);
-    let steps: usize = args
-        .get(2)
-        .map(|s| s.parse())
-        .transpose()?
-        .unwrap_or(100_000);
+    let steps: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(100_000);
     // Several simulations stepped in turn, as a vector env's copies are (their data competes for cache).
     let copies: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let mut sims = (0..copies.max(1))

@@ -52,11 +52,7 @@ fn read_message(
 fn serve(port: u16, observations: usize, actions: usize, binary: bool) -> std::io::Result<()> {
     let mut stream = connect(port)?;
     stream.set_nodelay(true)?;
-    let version = if binary {
-        r#", "binaryVersion": 1"#
-    } else {
-        ""
-    };
+    let version = if binary { r#", "binaryVersion": 1"# } else { "" };
     let handshake =
         format!(r#"{{"actionCount": {actions}, "observationCount": {observations}{version}}}"#);
     stream.write_all(handshake.as_bytes())?;
@@ -106,12 +102,8 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let number =
         |i: usize, default: usize| args.get(i).and_then(|a| a.parse().ok()).unwrap_or(default);
-    let (port, copies, observations, actions) = (
-        number(0, 5555) as u16,
-        number(1, 1),
-        number(2, 17),
-        number(3, 6),
-    );
+    let (port, copies, observations, actions) =
+        (number(0, 5555) as u16, number(1, 1), number(2, 17), number(3, 6));
     let binary = args.get(4).is_some_and(|a| a == "binary");
     let threads: Vec<_> = (0..copies)
         .map(|i| std::thread::spawn(move || serve(port + i as u16, observations, actions, binary)))

@@ -29,6 +29,15 @@ pub const OPTIMIZER: &str = "optimizer.safetensors";
 pub const STATE: &str = "training_state.json";
 pub const REPLAY_BUFFER: &str = "replay_buffer.safetensors";
 
+/// What a checkpoint holds of an agent: its variables and its optimisers, each under a name of its own, in
+/// a fixed order (the algorithm's choice of names is what its saved models contain).
+pub trait Checkpointed {
+    /// Every variable of every network, e.g. `policy.3` (see [`numbered`]).
+    fn variables(&self) -> Vec<(String, Var)>;
+    /// Every optimiser, e.g. `policy_optimizer`.
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)>;
+}
+
 /// No extra fields (for [`ModelInfo`] and [`TrainingState`] of algorithms that need none).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct NoExtras {}
@@ -50,8 +59,33 @@ pub struct ModelInfo<H, X = NoExtras> {
 }
 
 impl<H, X> ModelInfo<H, X> {
+    /// What a model trained on `spec` says about itself.
+    pub fn new(
+        algorithm: &str,
+        spec: &crate::EnvSpec,
+        global_step: u64,
+        hyperparameters: H,
+        extras: X,
+    ) -> Self {
+        ModelInfo {
+            algorithm: algorithm.into(),
+            env_id: spec.id.clone(),
+            obs_dim: spec.observation_space.flat_dim(),
+            action_dim: spec.action_space.flat_dim(),
+            global_step,
+            hyperparameters,
+            extras,
+        }
+    }
+
     /// Refuses a model trained on an env of other dimensions, naming both envs.
-    pub fn check_fits(&self, dir: &Path, env_id: &str, obs_dim: usize, action_dim: usize) -> Result<()> {
+    pub fn check_fits(
+        &self,
+        dir: &Path,
+        env_id: &str,
+        obs_dim: usize,
+        action_dim: usize,
+    ) -> Result<()> {
         if (self.obs_dim, self.action_dim) != (obs_dim, action_dim) {
             bail!(
                 "the model in {} was trained on `{}` ({} observations, {} actions); `{env_id}` has {obs_dim} and {action_dim}",
@@ -67,7 +101,10 @@ impl<H, X> ModelInfo<H, X> {
 
 /// Reads a model folder's [`ModelInfo`], refusing one saved by another algorithm and saying what to pass
 /// when `dir` is a run folder rather than a model folder.
-pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(dir: &Path, algorithm: &str) -> Result<ModelInfo<H, X>> {
+pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(
+    dir: &Path,
+    algorithm: &str,
+) -> Result<ModelInfo<H, X>> {
     let path = resolve(dir)?.join(CONFIG);
     let text = std::fs::read_to_string(&path).with_context(|| not_a_model(dir, algorithm))?;
     let value: serde_json::Value =
@@ -81,11 +118,15 @@ pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(dir: &Path, algorithm
     }
     match value.get("algorithm").and_then(|a| a.as_str()) {
         Some(saved) if saved != algorithm => {
-            bail!("{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)", dir.display())
+            bail!(
+                "{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)",
+                dir.display()
+            )
         }
         _ => {}
     }
-    serde_json::from_value(value).with_context(|| format!("{} is not a saved {algorithm} model", path.display()))
+    serde_json::from_value(value)
+        .with_context(|| format!("{} is not a saved {algorithm} model", path.display()))
 }
 
 fn not_a_model(dir: &Path, algorithm: &str) -> String {
@@ -93,6 +134,28 @@ fn not_a_model(dir: &Path, algorithm: &str) -> String {
         "{} is not a saved {algorithm} model (no {CONFIG}); pass a run's models/best or models/latest folder",
         dir.display()
     )
+}
+
+/// `--load-model DIR`: reads the model's [`ModelInfo`], checks it fits `spec` and loads its weights into
+/// `vars`.
+pub fn load_model<H: DeserializeOwned, X: DeserializeOwned>(
+    dir: &Path,
+    algorithm: &str,
+    spec: &crate::EnvSpec,
+    agent: &impl Checkpointed,
+) -> Result<ModelInfo<H, X>> {
+    let vars = agent.variables();
+    let info: ModelInfo<H, X> = read_info(dir, algorithm)?;
+    let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
+    info.check_fits(dir, &spec.id, obs_dim, action_dim)?;
+    load_weights(dir, &vars)?;
+    crate::logging::log_line(&format!(
+        "loaded model {} (trained on {} for {} steps)",
+        dir.display(),
+        info.env_id,
+        info.global_step
+    ));
+    Ok(info)
 }
 
 /// Names variables `prefix.0`, `prefix.1`, ... in the order given (the order the networks list them).
@@ -104,13 +167,19 @@ pub fn numbered(prefix: &str, vars: Vec<Var>) -> Vec<(String, Var)> {
 /// saved shapes (the hyperparameters of the model's [`ModelInfo`]).
 pub fn load_weights(dir: &Path, vars: &[(String, Var)]) -> Result<()> {
     let path = resolve(dir)?.join(WEIGHTS);
-    let saved = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?;
+    let saved = candle_core::safetensors::load(&path, &Device::Cpu)
+        .with_context(|| format!("reading {}", path.display()))?;
     for (name, var) in vars {
         let Some(tensor) = saved.get(name) else {
             bail!("{} has no tensor `{name}` (was it saved by another algorithm?)", path.display());
         };
         if tensor.dims() != var.dims() {
-            bail!("{}: `{name}` is {:?}, the network needs {:?}", path.display(), tensor.dims(), var.dims());
+            bail!(
+                "{}: `{name}` is {:?}, the network needs {:?}",
+                path.display(),
+                tensor.dims(),
+                var.dims()
+            );
         }
         var.set(tensor)?;
     }
@@ -118,7 +187,12 @@ pub fn load_weights(dir: &Path, vars: &[(String, Var)]) -> Result<()> {
 }
 
 /// Saves a model (`models/best`): the weights and `info`, swapped in atomically.
-pub fn save_model<I: Serialize>(dir: &Path, vars: &[(String, Var)], info: &I, global_step: u64) -> Result<()> {
+pub fn save_model<I: Serialize>(
+    dir: &Path,
+    vars: &[(String, Var)],
+    info: &I,
+    global_step: u64,
+) -> Result<()> {
     commit_folder(dir, global_step, |fresh| {
         write_weights(fresh, vars)?;
         write_json(fresh, CONFIG, info)
@@ -126,14 +200,17 @@ pub fn save_model<I: Serialize>(dir: &Path, vars: &[(String, Var)], info: &I, gl
 }
 
 fn write_weights(dir: &Path, vars: &[(String, Var)]) -> Result<()> {
-    let tensors: HashMap<String, Tensor> = vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
+    let tensors: HashMap<String, Tensor> =
+        vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
     let path = dir.join(WEIGHTS);
-    candle_core::safetensors::save(&tensors, &path).with_context(|| format!("writing {}", path.display()))
+    candle_core::safetensors::save(&tensors, &path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn write_json(dir: &Path, name: &str, value: &impl Serialize) -> Result<()> {
     let path = dir.join(name);
-    std::fs::write(&path, serde_json::to_string_pretty(value)? + "\n").with_context(|| format!("writing {}", path.display()))
+    std::fs::write(&path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `-inf` is written as JSON `null` (JSON has no infinities): read it back as `-inf`.
@@ -234,15 +311,18 @@ pub fn save_latest<I: Serialize, X: Serialize>(dir: &Path, latest: &Latest<I, X>
                 moments.insert(format!("{name}.v.{i}"), Tensor::from_slice(v, v.len(), &device)?);
             }
         }
-        candle_core::safetensors::save(&moments, fresh.join(OPTIMIZER)).context("writing the optimizer state")?;
+        candle_core::safetensors::save(&moments, fresh.join(OPTIMIZER))
+            .context("writing the optimizer state")?;
         if let Some(buffer) = latest.replay_buffer {
             let mut arrays = HashMap::new();
             let columns = buffer.to_arrays().into_iter().map(|a| (a.name, a.values, a.width));
             for (name, values, width) in columns.chain(latest.replay_columns.iter().copied()) {
                 let rows = values.len() / width.max(1);
-                arrays.insert(name.to_string(), Tensor::from_slice(values, (rows, width), &device)?);
+                arrays
+                    .insert(name.to_string(), Tensor::from_slice(values, (rows, width), &device)?);
             }
-            candle_core::safetensors::save(&arrays, fresh.join(REPLAY_BUFFER)).context("writing the replay buffer")?;
+            candle_core::safetensors::save(&arrays, fresh.join(REPLAY_BUFFER))
+                .context("writing the replay buffer")?;
         }
         // Last: a folder with a training state is complete.
         write_json(fresh, STATE, &state)
@@ -274,7 +354,12 @@ pub fn load_latest<X: DeserializeOwned>(
     let saved = candle_core::safetensors::load(dir.join(OPTIMIZER), &Device::Cpu)
         .with_context(|| format!("reading {}", dir.join(OPTIMIZER).display()))?;
     if state.optimizer_steps.len() != optimizers.len() {
-        bail!("{} has {} optimizers, the agent {}", dir.display(), state.optimizer_steps.len(), optimizers.len());
+        bail!(
+            "{} has {} optimizers, the agent {}",
+            dir.display(),
+            state.optimizer_steps.len(),
+            optimizers.len()
+        );
     }
     for ((name, optimizer), &steps) in optimizers.iter_mut().zip(&state.optimizer_steps) {
         optimizer.steps = steps;
@@ -285,7 +370,11 @@ pub fn load_latest<X: DeserializeOwned>(
                 let Some(tensor) = saved.get(&key) else { bail!("{OPTIMIZER} has no `{key}`") };
                 let values: Vec<f32> = tensor.to_vec1()?;
                 if values.len() != moment.len() {
-                    bail!("{OPTIMIZER}: `{key}` has {} values, the network needs {}", values.len(), moment.len());
+                    bail!(
+                        "{OPTIMIZER}: `{key}` has {} values, the network needs {}",
+                        values.len(),
+                        moment.len()
+                    );
                 }
                 moment.copy_from_slice(&values);
             }
@@ -294,7 +383,8 @@ pub fn load_latest<X: DeserializeOwned>(
     let mut replay_columns = HashMap::new();
     if let (Some(next), Some(buffer)) = (state.replay_buffer_next, buffer) {
         let path = dir.join(REPLAY_BUFFER);
-        let saved = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?;
+        let saved = candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("reading {}", path.display()))?;
         let mut own = Vec::new();
         for (name, tensor) in saved {
             let values = tensor.flatten_all()?.to_vec1::<f32>()?;
@@ -309,13 +399,56 @@ pub fn load_latest<X: DeserializeOwned>(
     Ok(Restored { state, replay_columns })
 }
 
+/// `--resume RUN_DIR`: restores `RUN_DIR/models/latest` into the agent's `vars` and `optimizers` (and the
+/// replay `buffer`, if the checkpoint holds one) and the random generator `rng`, and reseeds the env copies
+/// past their original seeds (their episodes cannot be restored: they start afresh). `None` without
+/// `--resume`.
+pub fn resume<X: DeserializeOwned>(
+    run_dir: Option<&Path>,
+    agent: &mut impl Checkpointed,
+    buffer: Option<&mut ReplayBuffer>,
+    (rng, vec_env, seed): (&mut ChaCha8Rng, &mut crate::VecEnv, u64),
+) -> Result<Option<Restored<X>>> {
+    let Some(run_dir) = run_dir else {
+        return Ok(None);
+    };
+    let vars = agent.variables();
+    let (vars, optimizers) = (&vars[..], &mut agent.optimizers()[..]);
+    let latest = run_dir.join("models/latest");
+    let has_buffer = buffer.is_some();
+    let mut restored_rows = 0;
+    let restored = match buffer {
+        Some(buffer) => {
+            let restored = load_latest(&latest, vars, optimizers, Some(&mut *buffer))?;
+            restored_rows = buffer.len();
+            restored
+        }
+        None => load_latest(&latest, vars, optimizers, None)?,
+    };
+    *rng = restored.state.rng()?;
+    vec_env.set_seed(seed + restored.state.global_step);
+    let buffer_note = match (has_buffer, restored.state.replay_buffer_next) {
+        (false, _) => String::new(),
+        (true, Some(_)) => format!("; replay buffer restored with {restored_rows} transitions"),
+        (true, None) => "; replay buffer empty: it refills before updates resume".into(),
+    };
+    crate::logging::log_line(&format!(
+        "resumed from {} at step {} ({} updates{buffer_note})",
+        latest.display(),
+        restored.state.global_step,
+        restored.state.nr_updates
+    ));
+    Ok(Some(restored))
+}
+
 /// The folder a model path stands for: itself when it exists; otherwise (a kill in the moment a run folder
 /// of the old layout moved to the new one) the newest complete `<name>@<step>` folder beside it.
 pub fn resolve(dir: &Path) -> Result<PathBuf> {
     if dir.exists() {
         return Ok(dir.to_path_buf());
     }
-    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name().and_then(|n| n.to_str())) else {
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name().and_then(|n| n.to_str()))
+    else {
         return Ok(dir.to_path_buf());
     };
     let newest = generations(parent, name)
@@ -329,7 +462,9 @@ pub fn resolve(dir: &Path) -> Result<PathBuf> {
 /// The `<name>@<step>[.<n>]` folders in `parent`, with their steps.
 fn generations(parent: &Path, name: &str) -> Vec<(u64, PathBuf)> {
     let prefix = format!("{name}@");
-    let Ok(entries) = std::fs::read_dir(parent) else { return Vec::new() };
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
     entries
         .flatten()
         .filter_map(|entry| {
@@ -342,7 +477,11 @@ fn generations(parent: &Path, name: &str) -> Vec<(u64, PathBuf)> {
 
 /// Writes a new version of the folder `dir` through `write` (into a fresh folder), syncs it to disk and
 /// swaps it in with one rename of the `dir` symlink; then removes older versions.
-fn commit_folder(dir: &Path, global_step: u64, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+fn commit_folder(
+    dir: &Path,
+    global_step: u64,
+    write: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
     let parent = dir.parent().context("a model folder needs a parent folder")?;
     let name = dir.file_name().and_then(|n| n.to_str()).context("a model folder needs a name")?;
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
@@ -371,7 +510,8 @@ fn commit_folder(dir: &Path, global_step: u64, write: impl FnOnce(&Path) -> Resu
     // Older versions (the one replaced, and any a kill left half-written) go only now.
     for (_, folder) in generations(parent, name) {
         if folder != fresh {
-            std::fs::remove_dir_all(&folder).with_context(|| format!("removing {}", folder.display()))?;
+            std::fs::remove_dir_all(&folder)
+                .with_context(|| format!("removing {}", folder.display()))?;
         }
     }
     Ok(())
@@ -388,7 +528,8 @@ fn swap_in(parent: &Path, name: &str, generation: &str) -> Result<()> {
     }
     let link = parent.join(format!(".{name}.link"));
     let _ = std::fs::remove_file(&link);
-    std::os::unix::fs::symlink(generation, &link).with_context(|| format!("creating {}", link.display()))?;
+    std::os::unix::fs::symlink(generation, &link)
+        .with_context(|| format!("creating {}", link.display()))?;
     std::fs::rename(&link, &dir).with_context(|| format!("swapping in {}", dir.display()))
 }
 
@@ -454,7 +595,12 @@ mod tests {
             buffer.push(&[x, -x], &[x / 3.0], x * 7.0, &[x + 1.0, x], t % 2 == 0);
         }
         let discounts = [0.99f32, 0.0, 0.98, 0.97];
-        let counters = Counters { global_step: 600, nr_updates: 42, nr_episodes: 3, best_recent_return: f64::NEG_INFINITY };
+        let counters = Counters {
+            global_step: 600,
+            nr_updates: 42,
+            nr_episodes: 3,
+            best_recent_return: f64::NEG_INFINITY,
+        };
         let info = serde_json::json!({"algorithm": "sac", "env_id": "Pendulum-v1"});
         let checkpoint = Latest {
             vars: &vars,
@@ -468,17 +614,32 @@ mod tests {
         };
         save_latest(&latest, &checkpoint).unwrap();
         // A second save at a later step replaces the first: one generation stays.
-        save_latest(&latest, &Latest { counters: Counters { global_step: 700, ..counters }, ..checkpoint }).unwrap();
-        let folders: Vec<_> = std::fs::read_dir(dir.join("models")).unwrap().flatten().map(|e| e.file_name()).collect();
+        save_latest(
+            &latest,
+            &Latest { counters: Counters { global_step: 700, ..counters }, ..checkpoint },
+        )
+        .unwrap();
+        let folders: Vec<_> = std::fs::read_dir(dir.join("models"))
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
         assert_eq!(folders.len(), 2, "the link and one folder: {folders:?}");
 
         let fresh = var(&[0.0, 0.0, 0.0]);
         let fresh_vars = vec![("policy.0".to_string(), fresh.clone())];
         let mut fresh_adam = Adam::new(vec![fresh.clone()], 0.01);
         let mut fresh_buffer = ReplayBuffer::new(4, 2, 1);
-        let restored: Restored<Extras> =
-            load_latest(&latest, &fresh_vars, &mut [("policy_optimizer", &mut fresh_adam)], Some(&mut fresh_buffer)).unwrap();
-        let bits = |t: &Tensor| t.to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let restored: Restored<Extras> = load_latest(
+            &latest,
+            &fresh_vars,
+            &mut [("policy_optimizer", &mut fresh_adam)],
+            Some(&mut fresh_buffer),
+        )
+        .unwrap();
+        let bits = |t: &Tensor| {
+            t.to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
         assert_eq!(bits(fresh.as_tensor()), bits(weights.as_tensor()));
         assert_eq!(fresh_adam.first_moments, adam.first_moments);
         assert_eq!(fresh_adam.second_moments, adam.second_moments);
@@ -500,7 +661,8 @@ mod tests {
     /// by the link; while only a generation folder exists (a kill mid-move), `resolve` finds it.
     #[test]
     fn old_plain_folders_load_and_are_replaced_by_the_link() {
-        let dir = std::env::temp_dir().join(format!("rlx-checkpoint-legacy-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("rlx-checkpoint-legacy-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let best = dir.join("models/best");
         std::fs::create_dir_all(&best).unwrap();
@@ -514,7 +676,8 @@ mod tests {
         save_model(&best, &vars, &serde_json::json!({"env_id": "y"}), 10).unwrap();
         assert!(std::fs::read_link(&best).is_ok(), "models/best is now the link");
         assert!(!dir.join("models/best@0.legacy").exists());
-        let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(best.join(CONFIG)).unwrap()).unwrap();
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(best.join(CONFIG)).unwrap()).unwrap();
         assert_eq!(info["env_id"], "y");
         std::fs::remove_file(&best).unwrap();
         assert_eq!(resolve(&best).unwrap(), dir.join("models/best@10"));

@@ -44,11 +44,7 @@ pub enum PhysicalState {
     Vector(Vec<f64>),
     /// MuJoCo generalised positions and velocities, plus (DeepMind Control tasks that randomise their model,
     /// such as the reacher's target) the task state; empty for every other env.
-    QposQvel {
-        qpos: Vec<f64>,
-        qvel: Vec<f64>,
-        task: Vec<f64>,
-    },
+    QposQvel { qpos: Vec<f64>, qvel: Vec<f64>, task: Vec<f64> },
 }
 
 impl PhysicalState {
@@ -142,10 +138,7 @@ pub struct TimeLimit<E> {
 
 impl<E: Env> TimeLimit<E> {
     pub fn new(inner: E) -> Self {
-        TimeLimit {
-            inner,
-            elapsed_steps: 0,
-        }
+        TimeLimit { inner, elapsed_steps: 0 }
     }
 }
 

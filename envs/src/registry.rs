@@ -37,12 +37,7 @@ macro_rules! mujoco {
 /// A DeepMind Control Suite task: its id is also its short name.
 macro_rules! dmc {
     ($id:literal, $make:expr) => {
-        Registration {
-            id: $id,
-            short_name: $id,
-            family: "dm control",
-            new: || $make,
-        }
+        Registration { id: $id, short_name: $id, family: "dm control", new: || $make }
     };
 }
 
@@ -86,24 +81,9 @@ static REGISTRY: &[Registration] = &[
     mujoco!("Swimmer-v5", "swimmer", Swimmer, V5),
     mujoco!("Reacher-v5", "reacher", Reacher, V5),
     mujoco!("Pusher-v5", "pusher", Pusher, V5),
-    mujoco!(
-        "InvertedPendulum-v5",
-        "inverted-pendulum",
-        InvertedPendulum,
-        V5
-    ),
-    mujoco!(
-        "InvertedDoublePendulum-v5",
-        "inverted-double-pendulum",
-        InvertedDoublePendulum,
-        V5
-    ),
-    mujoco!(
-        "HumanoidStandup-v5",
-        "humanoid-standup",
-        HumanoidStandup,
-        V5
-    ),
+    mujoco!("InvertedPendulum-v5", "inverted-pendulum", InvertedPendulum, V5),
+    mujoco!("InvertedDoublePendulum-v5", "inverted-double-pendulum", InvertedDoublePendulum, V5),
+    mujoco!("HumanoidStandup-v5", "humanoid-standup", HumanoidStandup, V5),
     mujoco!("Humanoid-v4", "humanoid-v4", Humanoid, V4),
     mujoco!("HalfCheetah-v4", "half-cheetah-v4", HalfCheetah, V4),
     mujoco!("Hopper-v4", "hopper-v4", Hopper, V4),
@@ -111,40 +91,16 @@ static REGISTRY: &[Registration] = &[
     mujoco!("Ant-v4", "ant-v4", Ant, V4),
     mujoco!("Swimmer-v4", "swimmer-v4", Swimmer, V4),
     mujoco!("Reacher-v4", "reacher-v4", Reacher, V4),
-    mujoco!(
-        "InvertedPendulum-v4",
-        "inverted-pendulum-v4",
-        InvertedPendulum,
-        V4
-    ),
-    mujoco!(
-        "InvertedDoublePendulum-v4",
-        "inverted-double-pendulum-v4",
-        InvertedDoublePendulum,
-        V4
-    ),
-    mujoco!(
-        "HumanoidStandup-v4",
-        "humanoid-standup-v4",
-        HumanoidStandup,
-        V4
-    ),
-    dmc!(
-        "dmc/cartpole-balance",
-        dmc::Cartpole::make("cartpole-balance", false, false)
-    ),
+    mujoco!("InvertedPendulum-v4", "inverted-pendulum-v4", InvertedPendulum, V4),
+    mujoco!("InvertedDoublePendulum-v4", "inverted-double-pendulum-v4", InvertedDoublePendulum, V4),
+    mujoco!("HumanoidStandup-v4", "humanoid-standup-v4", HumanoidStandup, V4),
+    dmc!("dmc/cartpole-balance", dmc::Cartpole::make("cartpole-balance", false, false)),
     dmc!(
         "dmc/cartpole-balance_sparse",
         dmc::Cartpole::make("cartpole-balance_sparse", false, true)
     ),
-    dmc!(
-        "dmc/cartpole-swingup",
-        dmc::Cartpole::make("cartpole-swingup", true, false)
-    ),
-    dmc!(
-        "dmc/cartpole-swingup_sparse",
-        dmc::Cartpole::make("cartpole-swingup_sparse", true, true)
-    ),
+    dmc!("dmc/cartpole-swingup", dmc::Cartpole::make("cartpole-swingup", true, false)),
+    dmc!("dmc/cartpole-swingup_sparse", dmc::Cartpole::make("cartpole-swingup_sparse", true, true)),
     dmc!("dmc/cheetah-run", dmc::Cheetah::make()),
     dmc!("dmc/walker-stand", dmc::Walker::make("walker-stand", 0.0)),
     dmc!("dmc/walker-walk", dmc::Walker::make("walker-walk", 1.0)),
@@ -152,10 +108,7 @@ static REGISTRY: &[Registration] = &[
     dmc!("dmc/hopper-stand", dmc::Hopper::make("hopper-stand", false)),
     dmc!("dmc/hopper-hop", dmc::Hopper::make("hopper-hop", true)),
     dmc!("dmc/reacher-easy", dmc::Reacher::make("reacher-easy", 0.05)),
-    dmc!(
-        "dmc/reacher-hard",
-        dmc::Reacher::make("reacher-hard", 0.015)
-    ),
+    dmc!("dmc/reacher-hard", dmc::Reacher::make("reacher-hard", 0.015)),
     dmc!("dmc/finger-spin", dmc::Finger::make()),
     dmc!("dmc/ball_in_cup-catch", dmc::BallInCup::make()),
     dmc!("dmc/pendulum-swingup", dmc::Pendulum::make()),
@@ -168,25 +121,19 @@ pub fn registered() -> &'static [Registration] {
 
 /// Names compare without case, `-` or `_`: `CartPole-v1`, `cartpole_v1` and `CARTPOLE-V1` are one name.
 pub(crate) fn normalized(name: &str) -> String {
-    name.chars()
-        .filter(|c| *c != '-' && *c != '_')
-        .flat_map(char::to_lowercase)
-        .collect()
+    name.chars().filter(|c| *c != '-' && *c != '_').flat_map(char::to_lowercase).collect()
 }
 
 /// Finds an environment by Gymnasium id or short name.
 pub fn lookup(name: &str) -> Result<&'static Registration> {
     let wanted = normalized(name);
-    if let Some(found) = REGISTRY
-        .iter()
-        .find(|r| normalized(r.id) == wanted || normalized(r.short_name) == wanted)
+    if let Some(found) =
+        REGISTRY.iter().find(|r| normalized(r.id) == wanted || normalized(r.short_name) == wanted)
     {
         return Ok(found);
     }
-    let known: Vec<String> = REGISTRY
-        .iter()
-        .map(|r| format!("{} ({})", r.short_name, r.id))
-        .collect();
+    let known: Vec<String> =
+        REGISTRY.iter().map(|r| format!("{} ({})", r.short_name, r.id)).collect();
     bail!(
         "unknown env `{name}`; known envs: {}, and socket (an env served by a client over TCP)",
         known.join(", ")
@@ -210,9 +157,7 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
 /// `ALE/<Game>-v5` (any case of the `ALE/` prefix) as its canonical id, for any name that asks for Atari.
 fn atari_id(name: &str) -> Option<String> {
     let (prefix, rest) = name.split_at_checked(4)?;
-    prefix
-        .eq_ignore_ascii_case("ale/")
-        .then(|| format!("ALE/{rest}"))
+    prefix.eq_ignore_ascii_case("ale/").then(|| format!("ALE/{rest}"))
 }
 
 #[cfg(feature = "atari")]
@@ -265,10 +210,7 @@ mod tests {
     fn ids_and_short_names_resolve_to_the_same_env() {
         assert_eq!(lookup("CartPole-v1").unwrap().id, "CartPole-v1");
         assert_eq!(lookup("cartpole").unwrap().id, "CartPole-v1");
-        assert_eq!(
-            lookup("mountain_car_continuous").unwrap().id,
-            "MountainCarContinuous-v0"
-        );
+        assert_eq!(lookup("mountain_car_continuous").unwrap().id, "MountainCarContinuous-v0");
         assert_eq!(lookup("MountainCar").unwrap().id, "MountainCar-v0");
     }
 
@@ -284,9 +226,8 @@ mod tests {
     #[test]
     fn wrong_action_space_names_env_space_and_algorithm() {
         let env = make("cartpole").unwrap();
-        let message = require_action_space(env.spec(), SpaceKind::Continuous, "sac")
-            .unwrap_err()
-            .to_string();
+        let message =
+            require_action_space(env.spec(), SpaceKind::Continuous, "sac").unwrap_err().to_string();
         assert_eq!(
             message,
             "env `CartPole-v1` has a discrete action space (Discrete(2)); \

@@ -97,12 +97,8 @@ impl RolloutBuffer {
                 };
                 let delta = self.rewards[k] + gamma * next_value - self.values[k];
                 let continues = !(self.terminated[k] || self.truncated[k]);
-                let advantage = delta
-                    + if continues {
-                        gamma * gae_lambda * next_advantage[i]
-                    } else {
-                        0.0
-                    };
+                let advantage =
+                    delta + if continues { gamma * gae_lambda * next_advantage[i] } else { 0.0 };
                 self.advantages[k] = advantage;
                 self.returns[k] = advantage + self.values[k];
                 next_advantage[i] = advantage;
@@ -136,9 +132,9 @@ impl RolloutBuffer {
                     minibatch.actions.resize(row + n, 0.0);
                     minibatch.actions[row + self.actions[k] as usize] = 1.0;
                 }
-                None => minibatch
-                    .actions
-                    .extend_from_slice(&self.actions[k * width..(k + 1) * width]),
+                None => {
+                    minibatch.actions.extend_from_slice(&self.actions[k * width..(k + 1) * width])
+                }
             }
             minibatch.old_log_probs.push(self.log_probs[k]);
             minibatch.advantages.push(self.advantages[k]);
@@ -181,11 +177,7 @@ impl Minibatch {
 fn standardize(values: &mut [f32]) {
     let n = values.len() as f64;
     let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-    let var = values
-        .iter()
-        .map(|&v| (f64::from(v) - mean).powi(2))
-        .sum::<f64>()
-        / n;
+    let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
     let std = var.sqrt() + 1e-8;
     for v in values.iter_mut() {
         *v = ((f64::from(*v) - mean) / std) as f32;
@@ -196,11 +188,7 @@ fn standardize(values: &mut [f32]) {
 /// better than a constant; NaN when the returns do not vary).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     let as_f64: Vec<f64> = returns.iter().map(|&r| f64::from(r)).collect();
-    let residuals: Vec<f64> = returns
-        .iter()
-        .zip(values)
-        .map(|(&r, &v)| f64::from(r - v))
-        .collect();
+    let residuals: Vec<f64> = returns.iter().zip(values).map(|(&r, &v)| f64::from(r - v)).collect();
     let var_returns = variance(&as_f64);
     if var_returns == 0.0 {
         return f64::NAN;
@@ -224,11 +212,9 @@ mod tests {
     fn gae_by_hand() {
         let (gamma, lambda) = (0.5f32, 0.5f32);
         let mut buffer = RolloutBuffer::new(3, 1, 1, 1);
-        for (value, reward, terminated, truncated) in [
-            (1.0, 1.0, false, false),
-            (2.0, 1.0, false, true),
-            (3.0, 2.0, true, false),
-        ] {
+        for (value, reward, terminated, truncated) in
+            [(1.0, 1.0, false, false), (2.0, 1.0, false, true), (3.0, 2.0, true, false)]
+        {
             buffer.push_inputs(&[0.0], &[0.0], &[0.0], &[value]);
             buffer.push_outcome(&[reward], &[terminated], &[truncated]);
         }
@@ -261,7 +247,10 @@ mod tests {
         assert_eq!(minibatch.observations, [3.0, 1.0]);
         assert_eq!(minibatch.actions, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
         assert_eq!(minibatch.old_log_probs, [-3.0, -1.0]);
-        assert!((minibatch.advantages[0] - 1.0).abs() < 1e-6 && (minibatch.advantages[1] + 1.0).abs() < 1e-6);
+        assert!(
+            (minibatch.advantages[0] - 1.0).abs() < 1e-6
+                && (minibatch.advantages[1] + 1.0).abs() < 1e-6
+        );
         assert!((explained_variance(&[1.0, 2.0], &[1.0, 2.0]) - 1.0).abs() < 1e-12);
         assert!(explained_variance(&[0.0, 0.0], &[1.0, 1.0]).is_nan());
     }

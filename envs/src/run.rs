@@ -8,14 +8,22 @@
 //! `load_model` and `resume`; its hyperparameters are a flattened `clap::Args` struct (what a saved model
 //! carries). [`parse_config`] works on those names.
 
-use crate::{Env, EnvSpec, Space};
+use crate::checkpoint::{
+    Checkpointed, Counters, Latest, ModelInfo, NoExtras, Restored, TrainingState,
+};
+use crate::logging::{log_line, Logger, RunArgs};
+use crate::nn::Adam;
+use crate::replay_buffer::ReplayBuffer;
+use crate::{Env, EnvArgs, EnvSpec, Space, VecEnv, VecStep};
 use anyhow::{bail, Context, Result};
 use clap::parser::ValueSource;
 use clap::ArgMatches;
+use rand_chacha::ChaCha8Rng;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// What a run does.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -102,9 +110,15 @@ fn read_json(path: &Path) -> Result<Value> {
 
 /// The saved configuration of the run in `run_dir` with the hyperparameters given on this command line
 /// (from `current`) applied on top, logging back into that folder.
-fn resumed_config(run_dir: &Path, current: &Value, hyperparameters: &[String], matches: &ArgMatches) -> Result<Value> {
+fn resumed_config(
+    run_dir: &Path,
+    current: &Value,
+    hyperparameters: &[String],
+    matches: &ArgMatches,
+) -> Result<Value> {
     let path = run_dir.join("config.json");
-    let saved = read_json(&path).with_context(|| format!("{} is not a run folder (no config.json)", run_dir.display()))?;
+    let saved = read_json(&path)
+        .with_context(|| format!("{} is not a run folder (no config.json)", run_dir.display()))?;
     let Some(mut config) = saved.get("config").cloned() else {
         bail!("{} is not a run's config.json (no `config`): pass the run folder, e.g. runs/<project>/<experiment>/<run>", path.display());
     };
@@ -150,6 +164,17 @@ impl ActionBounds {
                 Ok(ActionBounds { low: low.clone(), high: high.clone() })
             }
             space => bail!("env `{}` has an unbounded action space ({space}); {algorithm} needs finite bounds to rescale to", spec.id),
+        }
+    }
+
+    /// An [`evaluate`] policy: `act`'s actions for an observation, mapped to the env's bounds.
+    pub fn policy<'a>(
+        &'a self,
+        act: impl Fn(&[f32]) -> Result<Vec<f32>> + 'a,
+    ) -> impl FnMut(&[f32], &mut [f32]) -> Result<()> + 'a {
+        move |observation, action| {
+            self.rescale(&act(observation)?, action);
+            Ok(())
         }
     }
 
@@ -201,6 +226,382 @@ impl Every {
     }
 }
 
+/// The bookkeeping of a training run: its counters, logger and schedule, the time spent acting and
+/// optimizing since the last log, and how its models are saved. The algorithm's loop owns the env and the
+/// agent and tells it what happened; it answers what is due (RL-X's `should_log`, `should_save`,
+/// `should_evaluate`) and writes the logs and checkpoints.
+pub struct Training {
+    pub counters: Counters,
+    pub logger: Logger,
+    /// `<run>/models`, where `best` and `latest` go.
+    pub models: PathBuf,
+    pub total_timesteps: u64,
+    algorithm: String,
+    spec: EnvSpec,
+    /// What saved models record as their hyperparameters.
+    hyperparameters: Value,
+    /// `--save-model`, `--save-replay-buffer`.
+    save_model: bool,
+    save_replay_buffer: bool,
+    log: Every,
+    latest: Every,
+    evaluation: Every,
+    evaluation_env: Option<Box<dyn Env>>,
+    evaluation_episodes: u64,
+    evaluation_seed: u64,
+    acting_time: f64,
+    optimizing_time: f64,
+    env_failure: Option<anyhow::Error>,
+}
+
+impl Training {
+    /// A new run folder, or (`resumed`) the run continued from its checkpoint. What it needs besides the
+    /// algorithm's name, hyperparameters (what saved models record) and env comes from the config by the
+    /// contract's names: the run folder (`runs_dir`, `project_name`, `exp_name`, `run_name`, `track_*`),
+    /// `total_timesteps`, `logging_frequency` (absent: every step), `save_latest_frequency`,
+    /// `evaluation_frequency` and `evaluation_episodes` (absent: never), `save_model`,
+    /// `save_replay_buffer` (absent: off), `seed` and, for the evaluation copy, the env flags.
+    pub fn open<X>(
+        algorithm: &str,
+        config: &impl Serialize,
+        hyperparameters: &impl Serialize,
+        spec: &EnvSpec,
+        resumed: Option<&Restored<X>>,
+    ) -> Result<Training> {
+        let flags = serde_json::to_value(config)?;
+        let number = |key: &str, absent: i64| flags[key].as_i64().unwrap_or(absent);
+        let total_timesteps =
+            flags["total_timesteps"].as_u64().context("the config's total_timesteps")?;
+        let run: RunArgs =
+            serde_json::from_value(flags.clone()).context("the config's run folder flags")?;
+        let env: EnvArgs =
+            serde_json::from_value(flags.clone()).context("the config's env flags")?;
+        let resumed = resumed.map(|r| &r.state);
+        let counters = resumed.map_or(
+            Counters {
+                global_step: 0,
+                nr_updates: 0,
+                nr_episodes: 0,
+                best_recent_return: f64::NEG_INFINITY,
+            },
+            TrainingState::counters,
+        );
+        let logger = Logger::open(
+            &run,
+            config,
+            total_timesteps,
+            resumed.map(|s| (s.global_step, s.nr_episodes)),
+        )?;
+        let step = counters.global_step;
+        let evaluation_frequency = number("evaluation_frequency", -1);
+        // Evaluation runs on its own copy (for `--env socket`, one more client on port + nr_envs).
+        let evaluation_env = match evaluation_frequency > 0 {
+            true => Some(env.make_one(number("nr_envs", 1) as usize)?),
+            false => None,
+        };
+        Ok(Training {
+            counters,
+            models: logger.run_dir().join("models"),
+            logger,
+            total_timesteps,
+            algorithm: algorithm.into(),
+            spec: spec.clone(),
+            hyperparameters: serde_json::to_value(hyperparameters)?,
+            save_model: flags["save_model"] == true,
+            save_replay_buffer: flags["save_replay_buffer"] == true,
+            log: Every::new(number("logging_frequency", 1) as u64, step),
+            latest: Every::new(number("save_latest_frequency", i64::MAX) as u64, step),
+            evaluation: Every::or_never(evaluation_frequency, step),
+            evaluation_env,
+            evaluation_episodes: number("evaluation_episodes", 0) as u64,
+            // Evaluation episodes are seeded apart from the training copies'.
+            evaluation_seed: number("seed", 0) as u64 + 1_000_000,
+            acting_time: 0.0,
+            optimizing_time: 0.0,
+            env_failure: None,
+        })
+    }
+
+    pub fn global_step(&self) -> u64 {
+        self.counters.global_step
+    }
+
+    /// Whether the run has env steps left (and the env has not failed).
+    pub fn running(&self) -> bool {
+        self.counters.global_step < self.total_timesteps && self.env_failure.is_none()
+    }
+
+    /// The learning rate `initial` decayed linearly to 0 over the run, at the current step.
+    pub fn annealed(&self, initial: f64) -> f64 {
+        initial * (1.0 - self.counters.global_step as f64 / self.total_timesteps as f64)
+    }
+
+    /// Counts one vector step (all copies) begun at `started`, logging its infos and finished episodes;
+    /// returns whether an episode ended.
+    pub fn record_step(&mut self, step: &VecStep, started: Instant) -> bool {
+        self.counters.global_step += step.rewards.len() as u64;
+        self.logger.add_step(&self.spec.info_names, step);
+        self.counters.nr_episodes = self.logger.nr_episodes();
+        self.acting_time += started.elapsed().as_secs_f64();
+        !step.episodes.is_empty()
+    }
+
+    /// Keeps the error of a failed env step: the loop ends, the run is saved and [`Training::finish`]
+    /// reports it.
+    pub fn record_env_failure(&mut self, error: anyhow::Error) {
+        self.env_failure = Some(error);
+    }
+
+    /// Counts `updates` updates begun at `started`, stopping on a non-finite loss, and logs their metrics.
+    pub fn record_update(
+        &mut self,
+        updates: u64,
+        metrics: &[(&str, f64)],
+        started: Instant,
+    ) -> Result<()> {
+        self.counters.nr_updates += updates;
+        check_losses(metrics, self.counters.global_step, &self.models)?;
+        self.logger.add_all(metrics);
+        self.optimizing_time += started.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// With `--save-model`: whether the mean return of the last 100 episodes beats the best so far, so
+    /// `models/best` is due (call it when an episode ended).
+    pub fn new_best(&mut self) -> bool {
+        match self.logger.recent_return() {
+            Some(recent) if self.save_model && recent > self.counters.best_recent_return => {
+                self.counters.best_recent_return = recent;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// With `--save-model`: whether a periodic `models/latest` is due (the last one is written after the
+    /// loop).
+    pub fn latest_due(&mut self) -> bool {
+        self.latest.due(self.counters.global_step) && self.running() && self.save_model
+    }
+
+    /// When an evaluation is due (`--evaluation-frequency`), runs `--evaluation-episodes` episodes of
+    /// `policy` (see [`evaluate`]) on the evaluation copy and logs their mean return and the time taken.
+    pub fn evaluate_if_due(
+        &mut self,
+        policy: impl FnMut(&[f32], &mut [f32]) -> Result<()>,
+    ) -> Result<()> {
+        let due = self.evaluation.due(self.counters.global_step);
+        let Some(env) = self.evaluation_env.as_mut().filter(|_| due) else {
+            return Ok(());
+        };
+        let started = Instant::now();
+        let returns =
+            evaluate(env.as_mut(), self.evaluation_episodes, self.evaluation_seed, policy)?;
+        self.logger.add("eval/episode_return", mean(&returns));
+        self.logger.add("time/evaluating_time", started.elapsed().as_secs_f64());
+        Ok(())
+    }
+
+    /// What a model saved now says about itself.
+    pub fn model_info<X>(&self, extras: X) -> ModelInfo<&Value, X> {
+        ModelInfo::new(
+            &self.algorithm,
+            &self.spec,
+            self.counters.global_step,
+            &self.hyperparameters,
+            extras,
+        )
+    }
+
+    /// Saves `models/best`; `extras` are what else the model needs (observation statistics, say).
+    pub fn save_best(&self, agent: &impl Checkpointed, extras: impl Serialize) -> Result<()> {
+        let info = self.model_info(extras);
+        crate::checkpoint::save_model(
+            &self.models.join("best"),
+            &agent.variables(),
+            &info,
+            self.counters.global_step,
+        )
+    }
+
+    /// With `--save-model`, saves `models/latest`: the model, Adam's moments, the counters, `rng`'s
+    /// position and, with `--save-replay-buffer`, the replay `buffer`.
+    pub fn save_latest(
+        &self,
+        agent: &mut impl Checkpointed,
+        rng: &ChaCha8Rng,
+        buffer: Option<&ReplayBuffer>,
+    ) -> Result<()> {
+        self.save_latest_with(agent, rng, (buffer, Vec::new()), (NoExtras {}, NoExtras {}))
+    }
+
+    /// [`Training::save_latest`] with what else the algorithm keeps: `model_extras` in the model's
+    /// config.json, `state_extras` in the training state, `replay_columns` beside the buffer's rows.
+    pub fn save_latest_with(
+        &self,
+        agent: &mut impl Checkpointed,
+        rng: &ChaCha8Rng,
+        (buffer, replay_columns): (Option<&ReplayBuffer>, Vec<(&str, &[f32], usize)>),
+        (model_extras, state_extras): (impl Serialize, impl Serialize),
+    ) -> Result<()> {
+        if !self.save_model {
+            return Ok(());
+        }
+        let (vars, info) = (agent.variables(), self.model_info(model_extras));
+        let optimizers: Vec<(&str, &Adam)> =
+            agent.optimizers().into_iter().map(|(n, o)| (n, &*o)).collect();
+        let latest = Latest {
+            vars: &vars,
+            optimizers: &optimizers,
+            info: &info,
+            counters: self.counters,
+            rng,
+            replay_buffer: buffer.filter(|_| self.save_replay_buffer),
+            replay_columns,
+            extras: state_extras,
+        };
+        crate::checkpoint::save_latest(&self.models.join("latest"), &latest)
+    }
+
+    /// Writes a log row when one is due (and at the end): `extra` metrics, the acting and optimizing time
+    /// since the last row, and the logger's own.
+    pub fn log_if_due(&mut self, extra: &[(&str, f64)]) -> Result<()> {
+        if self.log.due(self.counters.global_step)
+            || self.counters.global_step >= self.total_timesteps
+        {
+            self.write_log(extra)?;
+        }
+        Ok(())
+    }
+
+    /// Writes a log row now (see [`Training::log_if_due`]).
+    pub fn write_log(&mut self, extra: &[(&str, f64)]) -> Result<()> {
+        self.logger.add_all(extra);
+        self.logger.add("time/acting_time", self.acting_time);
+        self.logger.add("time/optimizing_time", self.optimizing_time);
+        self.logger.write(self.counters.global_step)?;
+        (self.acting_time, self.optimizing_time) = (0.0, 0.0);
+        Ok(())
+    }
+
+    /// The end of the run: `done` and the run folder, or the env's failure and how to resume.
+    pub fn finish(self) -> Result<()> {
+        let (steps, updates, run_dir) =
+            (self.counters.global_step, self.counters.nr_updates, self.logger.run_dir());
+        match self.env_failure {
+            Some(error) => Err(stopped_by_env(error, steps, run_dir, self.save_model)),
+            None => {
+                log_line(&format!(
+                    "done: {steps} steps, {updates} updates; run folder {}",
+                    run_dir.display()
+                ));
+                Ok(())
+            }
+        }
+    }
+}
+
+/// The env side of an off-policy loop: the vector env with its spec and action bounds, the observations
+/// the policy acts on, its actions, and the replay buffer every transition goes to.
+pub struct OffPolicyEnv {
+    pub vec_env: VecEnv,
+    pub spec: EnvSpec,
+    pub bounds: ActionBounds,
+    pub buffer: ReplayBuffer,
+    /// The copies' current observations, one row each.
+    pub observations: Vec<f32>,
+    /// The policy's actions in [-1, 1], one row per copy (stored in the buffer as they are).
+    pub policy_actions: Vec<f32>,
+    env_actions: Vec<f32>,
+    seed: u64,
+}
+
+impl OffPolicyEnv {
+    /// `--nr-envs` copies of `--env` with a replay buffer of `buffer_size` transitions; refuses image
+    /// observations, discrete or unbounded actions and a buffer smaller than a batch.
+    pub fn new(
+        env: &EnvArgs,
+        seed: u64,
+        algorithm: &str,
+        (buffer_size, batch_size): (u64, u64),
+    ) -> Result<OffPolicyEnv> {
+        let vec_env = env.make_vec(seed)?;
+        let spec = vec_env.spec().clone();
+        crate::require_vector_observations(&spec, algorithm)?;
+        let bounds = ActionBounds::of(&spec, algorithm)?;
+        check_batch_fits(batch_size, buffer_size)?;
+        let (obs_dim, action_dim, nr_envs) =
+            (spec.observation_space.flat_dim(), spec.action_space.flat_dim(), vec_env.nr_envs());
+        Ok(OffPolicyEnv {
+            buffer: ReplayBuffer::new(buffer_size as usize, obs_dim, action_dim),
+            observations: vec![0.0; nr_envs * obs_dim],
+            policy_actions: vec![0.0; nr_envs * action_dim],
+            env_actions: vec![0.0; nr_envs * action_dim],
+            vec_env,
+            spec,
+            bounds,
+            seed,
+        })
+    }
+
+    /// `--resume RUN_DIR` (see [`crate::checkpoint::resume`]): the agent, the replay buffer and `rng` as
+    /// the run's latest checkpoint left them; `None` without `--resume`.
+    pub fn resume(
+        &mut self,
+        run_dir: Option<&Path>,
+        agent: &mut impl Checkpointed,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Option<Restored<NoExtras>>> {
+        let resuming = (rng, &mut self.vec_env, self.seed);
+        crate::checkpoint::resume(run_dir, agent, Some(&mut self.buffer), resuming)
+    }
+
+    /// Resets every copy (after a resume reseeded them) for the first observations.
+    pub fn reset(&mut self) -> Result<()> {
+        self.observations.copy_from_slice(self.vec_env.reset()?);
+        Ok(())
+    }
+
+    /// Steps every copy with its policy action mapped to the env's bounds, stores the transitions (each
+    /// copy's true next observation, so a truncated episode bootstraps from where it ended) and records the
+    /// step begun at `started` in `training`; returns whether an episode ended, or `None` when the env
+    /// failed (recorded in `training`: end the loop).
+    pub fn step(&mut self, training: &mut Training, started: Instant) -> Option<bool> {
+        self.bounds.rescale(&self.policy_actions, &mut self.env_actions);
+        match self.vec_env.step(&self.env_actions) {
+            Ok(step) => {
+                self.buffer.push_vector_step(&self.observations, &self.policy_actions, step);
+                self.observations.copy_from_slice(&step.observations);
+                Some(training.record_step(step, started))
+            }
+            Err(error) => {
+                training.record_env_failure(error);
+                None
+            }
+        }
+    }
+}
+
+/// The env copy evaluation runs on, when it runs (for `--env socket`, one more client on port + nr_envs).
+pub fn evaluation_env(
+    env: &EnvArgs,
+    evaluation_frequency: i64,
+    nr_envs: usize,
+) -> Result<Option<Box<dyn Env>>> {
+    match evaluation_frequency > 0 {
+        true => Ok(Some(env.make_one(nr_envs)?)),
+        false => Ok(None),
+    }
+}
+
+/// Refuses a replay buffer that cannot hold one batch.
+pub fn check_batch_fits(batch_size: u64, buffer_size: u64) -> Result<()> {
+    if batch_size == 0 || buffer_size < batch_size {
+        bail!("--buffer-size ({buffer_size}) must hold at least one batch (--batch-size {batch_size})");
+    }
+    Ok(())
+}
+
 /// Stops training on a loss that is not finite, naming it, the step and where the saved models are.
 pub fn check_losses(metrics: &[(&str, f64)], global_step: u64, models: &Path) -> Result<()> {
     for (name, value) in metrics.iter().filter(|(name, _)| name.starts_with("loss/")) {
@@ -215,7 +616,12 @@ pub fn check_losses(metrics: &[(&str, f64)], global_step: u64, models: &Path) ->
 }
 
 /// The error of a run the env stopped (a socket client's bad message, say), saying how to continue it.
-pub fn stopped_by_env(error: anyhow::Error, global_step: u64, run_dir: &Path, saved: bool) -> anyhow::Error {
+pub fn stopped_by_env(
+    error: anyhow::Error,
+    global_step: u64,
+    run_dir: &Path,
+    saved: bool,
+) -> anyhow::Error {
     match saved {
         true => error.context(format!(
             "training stopped at step {global_step}; models/latest holds it: `--resume {}` continues",
@@ -274,7 +680,8 @@ pub fn print_test_returns(returns: &[f64]) {
         println!("Episode {} - Return: {r}", i + 1);
     }
     let m = mean(returns);
-    let std = (returns.iter().map(|r| (r - m).powi(2)).sum::<f64>() / returns.len().max(1) as f64).sqrt();
+    let std =
+        (returns.iter().map(|r| (r - m).powi(2)).sum::<f64>() / returns.len().max(1) as f64).sqrt();
     println!("Mean return over {} episodes: {m} +- {std}", returns.len());
 }
 
@@ -305,8 +712,17 @@ mod tests {
     #[test]
     fn only_non_finite_losses_stop_training() {
         let models = Path::new("runs/p/e/r/models");
-        assert!(check_losses(&[("loss/q_loss", 1.0), ("v_value/explained_variance", f64::NAN)], 5, models).is_ok());
-        let error = check_losses(&[("loss/q_loss", f64::INFINITY)], 5, models).unwrap_err().to_string();
-        assert!(error.contains("loss/q_loss is inf at step 5") && error.contains("runs/p/e/r/models"), "{error}");
+        assert!(check_losses(
+            &[("loss/q_loss", 1.0), ("v_value/explained_variance", f64::NAN)],
+            5,
+            models
+        )
+        .is_ok());
+        let error =
+            check_losses(&[("loss/q_loss", f64::INFINITY)], 5, models).unwrap_err().to_string();
+        assert!(
+            error.contains("loss/q_loss is inf at step 5") && error.contains("runs/p/e/r/models"),
+            "{error}"
+        );
     }
 }

@@ -13,20 +13,12 @@ use std::fmt;
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Space {
     /// Real vectors with per-dimension bounds (`low` and `high` may be infinite).
-    Box {
-        shape: Vec<usize>,
-        low: Vec<f32>,
-        high: Vec<f32>,
-    },
+    Box { shape: Vec<usize>, low: Vec<f32>, high: Vec<f32> },
     /// One of `n` choices, `0..n`.
     Discrete { n: usize },
     /// Images of `channels x height x width` pixels with values 0-255 (`u8`), channel-major (CHW): the flat
     /// index of channel c, row y, column x is `(c * height + y) * width + x`. Observations only.
-    Image {
-        channels: usize,
-        height: usize,
-        width: usize,
-    },
+    Image { channels: usize, height: usize, width: usize },
 }
 
 /// Which kind of space an algorithm needs; see [`crate::require_action_space`].
@@ -51,11 +43,7 @@ impl Space {
     /// A box of `low.len()` dimensions.
     pub fn new_box(low: Vec<f32>, high: Vec<f32>) -> Space {
         assert_eq!(low.len(), high.len(), "box bounds of different lengths");
-        Space::Box {
-            shape: vec![low.len()],
-            low,
-            high,
-        }
+        Space::Box { shape: vec![low.len()], low, high }
     }
 
     /// A box with the same bounds in every dimension.
@@ -76,11 +64,7 @@ impl Space {
         match self {
             Space::Box { low, .. } => low.len(),
             Space::Discrete { .. } => 1,
-            Space::Image {
-                channels,
-                height,
-                width,
-            } => channels * height * width,
+            Space::Image { channels, height, width } => channels * height * width,
         }
     }
 
@@ -89,10 +73,7 @@ impl Space {
         match self {
             Space::Box { low, high, .. } => {
                 for ((value, &lo), &hi) in out.iter_mut().zip(low).zip(high) {
-                    assert!(
-                        lo.is_finite() && hi.is_finite(),
-                        "cannot sample an unbounded box"
-                    );
+                    assert!(lo.is_finite() && hi.is_finite(), "cannot sample an unbounded box");
                     *value = rng.random_range(lo..=hi);
                 }
             }
@@ -127,9 +108,9 @@ impl Space {
                     Err(format!("{a} is not an action of {self}"))
                 }
             }
-            Space::Image { .. } => Err(format!(
-                "{self} is an observation space, not an action space"
-            )),
+            Space::Image { .. } => {
+                Err(format!("{self} is an observation space, not an action space"))
+            }
         }
     }
 }
@@ -138,14 +119,10 @@ impl fmt::Display for Space {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Space::Discrete { n } => write!(f, "Discrete({n})"),
-            Space::Image {
-                channels,
-                height,
-                width,
-            } => write!(f, "Image({channels}x{height}x{width} u8, CHW)"),
-            Space::Box {
-                shape, low, high, ..
-            } => {
+            Space::Image { channels, height, width } => {
+                write!(f, "Image({channels}x{height}x{width} u8, CHW)")
+            }
+            Space::Box { shape, low, high, .. } => {
                 let bound = |values: &[f32]| {
                     let first = values.first().copied().unwrap_or(0.0);
                     if values.iter().all(|&v| v == first) {
@@ -186,9 +163,6 @@ mod tests {
         }
         assert!(space.check(&[0.0, f32::NAN]).is_err());
         assert_eq!(space.to_string(), "Box([-2.0, 0.0], [2.0, 0.5], [2])");
-        assert_eq!(
-            Space::uniform_box(3, -1.0, 1.0).to_string(),
-            "Box(-1, 1, [3])"
-        );
+        assert_eq!(Space::uniform_box(3, -1.0, 1.0).to_string(), "Box(-1, 1, [3])");
     }
 }

@@ -67,10 +67,7 @@ impl EnvArgs {
 
     pub fn socket_options(&self) -> Result<SocketOptions> {
         if !(self.step_timeout >= 0.0 && self.step_timeout.is_finite()) {
-            bail!(
-                "--step-timeout must be a number of seconds >= 0, got {}",
-                self.step_timeout
-            );
+            bail!("--step-timeout must be a number of seconds >= 0, got {}", self.step_timeout);
         }
         Ok(SocketOptions {
             ip: self.ip.clone(),
@@ -87,12 +84,7 @@ impl EnvArgs {
             let envs = make_socket_envs(&self.socket_options()?, 0, self.nr_envs as usize)?;
             return VecEnv::from_envs(envs, seed, self.env_threads as usize);
         }
-        VecEnv::new(
-            &self.env,
-            self.nr_envs as usize,
-            seed,
-            self.env_threads as usize,
-        )
+        VecEnv::new(&self.env, self.nr_envs as usize, seed, self.env_threads as usize)
     }
 
     /// One more copy of `--env` (for evaluation or test mode); a socket copy listens on port + `index`.
@@ -148,9 +140,7 @@ struct Copy {
 
 impl Copy {
     fn step(&mut self, action: &[f32]) -> Result<()> {
-        let step = self
-            .env
-            .step(action, &mut self.next_observation, &mut self.info)?;
+        let step = self.env.step(action, &mut self.next_observation, &mut self.info)?;
         self.reward = step.reward;
         self.terminated = step.terminated;
         self.truncated = step.truncated;
@@ -186,9 +176,7 @@ pub struct VecEnv {
 impl VecEnv {
     /// `nr_envs` copies of the env named `name`, stepped on `env_threads` threads.
     pub fn new(name: &str, nr_envs: usize, seed: u64, env_threads: usize) -> Result<VecEnv> {
-        let envs = (0..nr_envs)
-            .map(|_| registry::make(name))
-            .collect::<Result<Vec<_>>>()?;
+        let envs = (0..nr_envs).map(|_| registry::make(name)).collect::<Result<Vec<_>>>()?;
         VecEnv::from_envs(envs, seed, env_threads)
     }
 
@@ -247,13 +235,7 @@ impl VecEnv {
             infos: vec![0.0; n * info_dim],
             episodes: Vec::with_capacity(n),
         };
-        Ok(VecEnv {
-            spec,
-            copies,
-            seed,
-            pool,
-            last,
-        })
+        Ok(VecEnv { spec, copies, seed, pool, last })
     }
 
     /// The spec of one copy.
@@ -303,8 +285,7 @@ impl VecEnv {
             );
         }
         let step_copy = |(i, (copy, action)): (usize, (&mut Copy, &[f32]))| {
-            copy.step(action)
-                .with_context(|| format!("stepping env copy {i}"))
+            copy.step(action).with_context(|| format!("stepping env copy {i}"))
         };
         let copies = &mut self.copies;
         match &self.pool {
@@ -344,11 +325,7 @@ impl VecEnv {
             last.terminated[i] = copy.terminated;
             last.truncated[i] = copy.truncated;
             if let Some((episode_return, episode_length)) = copy.ended {
-                last.episodes.push(EpisodeEnd {
-                    env_index: i,
-                    episode_return,
-                    episode_length,
-                });
+                last.episodes.push(EpisodeEnd { env_index: i, episode_return, episode_length });
             }
         }
     }

@@ -15,19 +15,10 @@ const FRAME: usize = 84 * 84;
 #[test]
 fn pong_observes_four_stacked_84x84_grayscale_frames() {
     let mut env = envs::make("ALE/Pong-v5").unwrap();
-    assert_eq!(
-        env.spec().observation_space,
-        Space::Image {
-            channels: 4,
-            height: 84,
-            width: 84
-        }
-    );
+    assert_eq!(env.spec().observation_space, Space::Image { channels: 4, height: 84, width: 84 });
     assert_eq!(env.spec().action_space, Space::Discrete { n: 6 });
     let first = reset(env.as_mut(), 1);
-    assert!(first
-        .iter()
-        .all(|&v| v.fract() == 0.0 && (0.0..=255.0).contains(&v)));
+    assert!(first.iter().all(|&v| v.fract() == 0.0 && (0.0..=255.0).contains(&v)));
     // At a reset all four frames are the first one.
     for c in 1..4 {
         assert_eq!(first[..FRAME], first[c * FRAME..(c + 1) * FRAME]);
@@ -53,14 +44,8 @@ fn same_seed_same_game_even_with_sticky_actions() {
         let mut info = vec![0.0; 1];
         let mut trace = Vec::new();
         for t in 0..300 {
-            let step = env
-                .step(&[(t * 7 % 4) as f32], &mut observation, &mut info)
-                .unwrap();
-            trace.push((
-                step.reward,
-                step.terminated,
-                observation.iter().sum::<f32>(),
-            ));
+            let step = env.step(&[(t * 7 % 4) as f32], &mut observation, &mut info).unwrap();
+            trace.push((step.reward, step.terminated, observation.iter().sum::<f32>()));
             if step.done() {
                 env.reset(None, &mut observation).unwrap();
             }
@@ -80,10 +65,7 @@ fn breakout_ends_training_episodes_per_life_and_reports_whole_games() {
     let mut games = Vec::new();
     for t in 0..20_000 {
         let step = vec_env.step(&[(t % 4) as f32]).unwrap();
-        assert!(
-            [-1.0, 0.0, 1.0].contains(&step.rewards[0]),
-            "clipped reward"
-        );
+        assert!([-1.0, 0.0, 1.0].contains(&step.rewards[0]), "clipped reward");
         clipped_sum += f64::from(step.rewards[0]);
         terminations += usize::from(step.terminated[0]);
         games.extend(step.episodes.iter().map(|e| e.episode_return));
@@ -109,10 +91,7 @@ fn space_invaders_scores_are_unclipped() {
         clipped_sum += f64::from(step.rewards[0]);
         if let Some(game) = step.episodes.first() {
             // Invaders are worth 5-30 points, so the game's score is several times the clipped sum.
-            assert!(
-                game.episode_return >= 4.0 * clipped_sum,
-                "{game:?} vs {clipped_sum}"
-            );
+            assert!(game.episode_return >= 4.0 * clipped_sum, "{game:?} vs {clipped_sum}");
             assert!(game.episode_return > 0.0);
             return;
         }

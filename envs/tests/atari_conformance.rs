@@ -46,10 +46,7 @@ fn replay(game: &str) {
 
     let rom = envs::atari::roms_dir().join(format!("{game}.bin"));
     let mut emulator = envs::atari::Emulator::new(&rom, 0, 0.0, 108_000).unwrap();
-    assert_eq!(
-        emulator.minimal_actions(),
-        fixture.minimal_actions.as_slice()
-    );
+    assert_eq!(emulator.minimal_actions(), fixture.minimal_actions.as_slice());
     let (height, width) = emulator.screen_size();
     let (mut gray, mut rgb) = (vec![0u8; height * width], vec![0u8; height * width * 3]);
     for (t, frame) in fixture.frames.iter().enumerate() {
@@ -57,11 +54,7 @@ fn replay(game: &str) {
         let context = format!("{game} frame {t}");
         assert_eq!(reward, frame.reward, "{context}: reward");
         assert_eq!(emulator.lives(), frame.lives, "{context}: lives");
-        assert_eq!(
-            emulator.game_over(),
-            frame.game_over,
-            "{context}: game over"
-        );
+        assert_eq!(emulator.game_over(), frame.game_over, "{context}: game over");
         emulator.grayscale(&mut gray);
         assert_eq!(fnv1a64(&gray), frame.gray, "{context}: grayscale screen");
         if let Some(expected) = &frame.rgb {

@@ -63,11 +63,7 @@ fn replay(env_id: &str) -> usize {
         env.reset(Some(episode.seed), &mut observation).unwrap();
         let state = PhysicalState::Vector(episode.init_state.clone());
         env.set_state(&state, &mut observation).unwrap();
-        assert_observation(
-            &format!("{name}, start"),
-            &observation,
-            &episode.initial_observation,
-        );
+        assert_observation(&format!("{name}, start"), &observation, &episode.initial_observation);
         assert_eq!(episode.actions.len(), episode.steps.len());
         for (t, (action, expected)) in episode.actions.iter().zip(&episode.steps).enumerate() {
             let context = format!("{name}, step {}", t + 1);

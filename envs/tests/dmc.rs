@@ -4,11 +4,7 @@
 use envs::{Env, PhysicalState};
 
 fn dmc_ids() -> Vec<&'static str> {
-    envs::registered()
-        .iter()
-        .filter(|r| r.family == "dm control")
-        .map(|r| r.id)
-        .collect()
+    envs::registered().iter().filter(|r| r.family == "dm control").map(|r| r.id).collect()
 }
 
 fn start(name: &str, seed: u64) -> Vec<f32> {
@@ -38,10 +34,7 @@ fn the_issue_tasks_are_registered_under_dmc_ids() {
         assert!(ids.contains(&format!("dmc/{wanted}").as_str()), "{wanted}");
     }
     // Case, `-` and `_` do not matter, as for every other env.
-    assert_eq!(
-        envs::lookup("DMC/ball-in-cup-catch").unwrap().id,
-        "dmc/ball_in_cup-catch"
-    );
+    assert_eq!(envs::lookup("DMC/ball-in-cup-catch").unwrap().id, "dmc/ball_in_cup-catch");
 }
 
 #[test]
@@ -50,11 +43,7 @@ fn every_task_resets_reproducibly_acts_in_minus_one_to_one_and_truncates_at_1000
         let first = start(id, 3);
         assert!(first.iter().all(|v| v.is_finite()), "{id}: {first:?}");
         assert_eq!(first, start(id, 3), "{id}: same seed, same start");
-        assert_ne!(
-            first,
-            start(id, 4),
-            "{id}: different seeds, different starts"
-        );
+        assert_ne!(first, start(id, 4), "{id}: different seeds, different starts");
 
         let mut env = envs::make(id).unwrap();
         let spec = env.spec().clone();
@@ -71,10 +60,7 @@ fn every_task_resets_reproducibly_acts_in_minus_one_to_one_and_truncates_at_1000
         let action = vec![0.5; action_dim];
         for t in 1..=1000 {
             let step = env.step(&action, &mut observation, &mut info).unwrap();
-            assert!(
-                (0.0..=1.0).contains(&step.reward),
-                "{id} step {t}: {step:?}"
-            );
+            assert!((0.0..=1.0).contains(&step.reward), "{id} step {t}: {step:?}");
             assert!(!step.terminated, "{id}: suite tasks never terminate");
             assert_eq!(step.truncated, t == 1000, "{id} step {t}");
         }
@@ -95,17 +81,12 @@ fn cartpole_starts_hanging_down_for_swingup_and_near_upright_for_balance() {
 #[test]
 fn random_starts_cover_their_ranges() {
     // Pendulum: the angle is uniform in [-pi, pi), so the pole starts above and below the horizontal.
-    let cosines: Vec<f32> = (0..40)
-        .map(|s| start("dmc/pendulum-swingup", s)[0])
-        .collect();
+    let cosines: Vec<f32> = (0..40).map(|s| start("dmc/pendulum-swingup", s)[0]).collect();
     assert!(cosines.iter().any(|&c| c > 0.5) && cosines.iter().any(|&c| c < -0.5));
     // Ball-in-cup: the ball's slide joints (qpos[2], qpos[3]) start in x +-0.2, z 0.2-0.5.
     for seed in 0..20 {
         let obs = start("dmc/ball_in_cup-catch", seed);
-        assert!(
-            obs[2].abs() <= 0.2 && (0.2..=0.5).contains(&obs[3]),
-            "{obs:?}"
-        );
+        assert!(obs[2].abs() <= 0.2 && (0.2..=0.5).contains(&obs[3]), "{obs:?}");
     }
     // Walker: the torso's rotation (an unlimited hinge) is uniform, so some starts are upside down.
     let upright: Vec<f32> = (0..40).map(|s| start("dmc/walker-walk", s)[0]).collect();
@@ -122,17 +103,12 @@ fn task_state_is_checked() {
         qvel: vec![0.0, 0.0],
         task,
     };
-    let message = format!(
-        "{:#}",
-        reacher.set_state(&state(vec![0.1]), &mut obs).unwrap_err()
-    );
+    let message = format!("{:#}", reacher.set_state(&state(vec![0.1]), &mut obs).unwrap_err());
     assert!(message.contains("target's [x, y]"), "{message}");
     // The observation's target-minus-fingertip vector (obs[2..4]) moves with the target the state places.
     let mut other = obs.clone();
     reacher.set_state(&state(vec![0.1, 0.0]), &mut obs).unwrap();
-    reacher
-        .set_state(&state(vec![0.0, 0.1]), &mut other)
-        .unwrap();
+    reacher.set_state(&state(vec![0.0, 0.1]), &mut other).unwrap();
     assert!((obs[2] - other[2] - 0.1).abs() < 1e-6 && (obs[3] - other[3] + 0.1).abs() < 1e-6);
     assert_eq!((obs[0], obs[1]), (0.1, 0.2), "qpos as given");
 
@@ -157,11 +133,7 @@ fn task_state_is_checked() {
     let mut obs = vec![0.0; 11];
     let message = hopper
         .set_state(
-            &PhysicalState::QposQvel {
-                qpos: vec![0.0; 6],
-                qvel: vec![0.0; 6],
-                task: vec![1.0],
-            },
+            &PhysicalState::QposQvel { qpos: vec![0.0; 6], qvel: vec![0.0; 6], task: vec![1.0] },
             &mut obs,
         )
         .unwrap_err()

@@ -54,9 +54,7 @@ fn run_folder_holds_config_and_progress_csv() {
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("config.json")).unwrap())
             .unwrap();
     assert_eq!(saved["config"]["learning_rate"], 0.0003);
-    assert!(saved["command_line"]
-        .as_array()
-        .is_some_and(|a| !a.is_empty()));
+    assert!(saved["command_line"].as_array().is_some_and(|a| !a.is_empty()));
 
     let csv = std::fs::read_to_string(run_dir.join("progress.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
@@ -66,17 +64,9 @@ fn run_folder_holds_config_and_progress_csv() {
     let cell =
         |row: usize, name: &str| lines[row].split(',').nth(column(name)).unwrap().to_string();
     assert_eq!(cell(1, "global_step"), "1000");
-    assert_eq!(
-        cell(1, "loss/q_loss"),
-        "1.5",
-        "the mean of the values added"
-    );
+    assert_eq!(cell(1, "loss/q_loss"), "1.5", "the mean of the values added");
     assert_eq!(cell(1, "rollout/episode_return"), "-150.5");
-    assert_eq!(
-        cell(1, "eval/episode_return"),
-        "",
-        "a column added later is blank before"
-    );
+    assert_eq!(cell(1, "eval/episode_return"), "", "a column added later is blank before");
     assert_eq!(cell(2, "eval/episode_return"), "-120");
     assert_eq!(cell(3, "loss/q_loss"), "0.25");
     assert_eq!(cell(3, "steps/nr_episodes"), "1");
@@ -85,10 +75,7 @@ fn run_folder_holds_config_and_progress_csv() {
     assert_eq!(cell(1, "rollout/episode_return_last_100"), "-150.5");
     assert_eq!(cell(3, "rollout/episode_return_last_100"), "-150.5");
     assert_eq!(cell(3, "rollout/episode_return"), "");
-    assert!(
-        lines.iter().all(|l| l.split(',').count() == header.len()),
-        "{csv}"
-    );
+    assert!(lines.iter().all(|l| l.split(',').count() == header.len()), "{csv}");
     std::fs::remove_dir_all(&runs).unwrap();
 }
 
@@ -101,28 +88,17 @@ fn tensorboard_reads_back_every_scalar() {
 
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv/bin/python");
-    assert!(
-        python.exists(),
-        "{} is missing: run scripts/setup",
-        python.display()
-    );
+    assert!(python.exists(), "{} is missing: run scripts/setup", python.display());
     let output = Command::new(&python)
         .arg(root.join("scripts/read_tensorboard.py"))
         .arg(runs.join("proj/exp/run1"))
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let mut scalars: BTreeMap<(String, i64), f64> = BTreeMap::new();
     for line in String::from_utf8(output.stdout).unwrap().lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        let key = (
-            v["tag"].as_str().unwrap().to_string(),
-            v["step"].as_i64().unwrap(),
-        );
+        let key = (v["tag"].as_str().unwrap().to_string(), v["step"].as_i64().unwrap());
         scalars.insert(key, v["value"].as_f64().unwrap());
     }
     let at = |tag: &str, step: i64| scalars.get(&(tag.to_string(), step)).copied();
@@ -148,10 +124,7 @@ fn a_resumed_run_keeps_rows_up_to_its_checkpoint_and_appends() {
     let mut logger = Logger::create(&args, &serde_json::json!({}), 3000).unwrap();
     log_three_steps(&mut logger);
     drop(logger);
-    let again = Logger::create(&args, &serde_json::json!({}), 3000)
-        .err()
-        .unwrap()
-        .to_string();
+    let again = Logger::create(&args, &serde_json::json!({}), 3000).err().unwrap().to_string();
     assert!(again.contains("already holds a run"), "{again}");
 
     // A checkpoint at step 2000: the row of step 3000 is logged again by the resumed process.
@@ -160,11 +133,7 @@ fn a_resumed_run_keeps_rows_up_to_its_checkpoint_and_appends() {
     resumed.add("loss/q_loss", 0.125);
     resumed.write(3000).unwrap();
     let csv = std::fs::read_to_string(runs.join("proj/exp/run1/progress.csv")).unwrap();
-    let steps: Vec<&str> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').next().unwrap())
-        .collect();
+    let steps: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(steps, ["1000", "2000", "3000"], "{csv}");
     assert!(csv.lines().last().unwrap().contains("0.125"), "{csv}");
     std::fs::remove_dir_all(&runs).unwrap();
@@ -183,11 +152,8 @@ fn env_infos_of_every_copy_count_towards_the_logged_mean() {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let row: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let value = |tag: &str| -> f64 {
-        row[header.iter().position(|h| *h == tag).unwrap()]
-            .parse()
-            .unwrap()
-    };
+    let value =
+        |tag: &str| -> f64 { row[header.iter().position(|h| *h == tag).unwrap()].parse().unwrap() };
     assert_eq!(value("env_info/speed"), 4.0);
     assert_eq!(value("env_info/height"), 40.0);
     std::fs::remove_dir_all(&runs).unwrap();

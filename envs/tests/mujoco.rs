@@ -48,10 +48,7 @@ fn reacher_targets_lie_in_the_disc_of_radius_0_2() {
         radii.push((obs[4] * obs[4] + obs[5] * obs[5]).sqrt());
     }
     assert!(radii.iter().all(|&r| r < 0.2 + 1e-6), "{radii:?}");
-    assert!(
-        radii.iter().any(|&r| r > 0.15),
-        "targets should spread over the disc"
-    );
+    assert!(radii.iter().any(|&r| r > 0.15), "targets should spread over the disc");
 }
 
 #[test]
@@ -60,18 +57,12 @@ fn threads_do_not_change_mujoco_rollouts() {
         let mut vec_env = VecEnv::new("hopper", 4, 11, threads).unwrap();
         let mut log = vec![vec_env.reset().unwrap().to_vec()];
         for t in 0..300 {
-            let actions: Vec<f32> = (0..12)
-                .map(|i| ((t * 13 + i * 7) % 11) as f32 / 5.0 - 1.0)
-                .collect();
+            let actions: Vec<f32> =
+                (0..12).map(|i| ((t * 13 + i * 7) % 11) as f32 / 5.0 - 1.0).collect();
             let step = vec_env.step(&actions).unwrap();
             log.push(step.next_observations.clone());
             log.push(step.rewards.clone());
-            log.push(
-                step.episodes
-                    .iter()
-                    .map(|e| e.episode_return as f32)
-                    .collect(),
-            );
+            log.push(step.episodes.iter().map(|e| e.episode_return as f32).collect());
         }
         log
     };
@@ -83,16 +74,10 @@ fn wrong_state_shapes_are_errors() {
     let mut env = envs::make("hopper").unwrap();
     let mut obs = vec![0.0; 11];
     env.reset(Some(0), &mut obs).unwrap();
-    let short = PhysicalState::QposQvel {
-        qpos: vec![0.0; 3],
-        qvel: vec![0.0; 6],
-        task: Vec::new(),
-    };
+    let short =
+        PhysicalState::QposQvel { qpos: vec![0.0; 3], qvel: vec![0.0; 6], task: Vec::new() };
     let message = env.set_state(&short, &mut obs).unwrap_err().to_string();
-    assert!(
-        message.contains("6 qpos and 6 qvel values, got 3 and 6"),
-        "{message}"
-    );
+    assert!(message.contains("6 qpos and 6 qvel values, got 3 and 6"), "{message}");
     let classic = PhysicalState::Vector(vec![0.0; 4]);
     let message = env.set_state(&classic, &mut obs).unwrap_err().to_string();
     assert!(message.contains("qpos"), "{message}");

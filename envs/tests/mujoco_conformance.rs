@@ -58,15 +58,10 @@ fn replay(family: &str, env_id: &str) {
         .join(family)
         .join(format!("{file}.json.gz"));
     let file = std::fs::File::open(&path).unwrap_or_else(|e| {
-        panic!(
-            "{}: {e} (regenerate with scripts/fixtures {family})",
-            path.display()
-        )
+        panic!("{}: {e} (regenerate with scripts/fixtures {family})", path.display())
     });
     let mut text = String::new();
-    flate2::read::GzDecoder::new(file)
-        .read_to_string(&mut text)
-        .unwrap();
+    flate2::read::GzDecoder::new(file).read_to_string(&mut text).unwrap();
     let fixture: Fixture = serde_json::from_str(&text).unwrap();
     assert_eq!(fixture.env_id, env_id);
 
@@ -84,11 +79,7 @@ fn replay(family: &str, env_id: &str) {
             task: episode.task.clone(),
         };
         env.set_state(&state, &mut observation).unwrap();
-        assert_observation(
-            &format!("{name}, start"),
-            &observation,
-            &episode.initial_observation,
-        );
+        assert_observation(&format!("{name}, start"), &observation, &episode.initial_observation);
         for (t, (action, expected)) in episode.actions.iter().zip(&episode.steps).enumerate() {
             let context = format!("{name}, step {}", t + 1);
             let step = env.step(action, &mut observation, &mut info).unwrap();
@@ -114,10 +105,7 @@ fn replay(family: &str, env_id: &str) {
             compared += 1;
         }
     }
-    assert!(
-        fixture.episodes.len() >= 2 && compared >= 600,
-        "{env_id}: {compared} steps compared"
-    );
+    assert!(fixture.episodes.len() >= 2 && compared >= 600, "{env_id}: {compared} steps compared");
 }
 
 macro_rules! conformance_tests {

@@ -86,15 +86,11 @@ fn json_messages_split_across_writes_or_coalesced_in_one() {
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [1.0, 2.0, 3.0]);
     let step = env.step(&[0.5, -0.25], &mut obs, &mut info).unwrap();
-    assert_eq!(
-        (step.reward, step.terminated, step.truncated),
-        (1.5, false, true)
-    );
+    assert_eq!((step.reward, step.terminated, step.truncated), (1.5, false, true));
     assert_eq!((obs, info), ([4.0, 5.0, 6.0], [7.5]));
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [0.0, 0.0, 1.0]);
-    env.step(&[0.0, 0.0], &mut obs, &mut info)
-        .expect_err("client hung up without reconnect");
+    env.step(&[0.0, 0.0], &mut obs, &mut info).expect_err("client hung up without reconnect");
     client.join().unwrap();
 }
 
@@ -128,9 +124,7 @@ fn reset_error_for(after: &'static [u8]) -> String {
     let (listener, port) = free_listener();
     let client = thread::spawn(move || {
         let mut stream = connect(port);
-        stream
-            .write_all(br#"{"actionCount": 1, "observationCount": 2}"#)
-            .unwrap();
+        stream.write_all(br#"{"actionCount": 1, "observationCount": 2}"#).unwrap();
         stream.write_all(after).unwrap();
         thread::sleep(Duration::from_millis(300));
     });
@@ -144,10 +138,7 @@ fn reset_error_for(after: &'static [u8]) -> String {
 #[test]
 fn malformed_json_wrong_lengths_and_nan_are_named_errors() {
     let malformed = reset_error_for(br#"{"observation": [1, 2}"#);
-    assert!(
-        malformed.contains("malformed") && malformed.contains("invalid JSON"),
-        "{malformed}"
-    );
+    assert!(malformed.contains("malformed") && malformed.contains("invalid JSON"), "{malformed}");
     let not_json = reset_error_for(b"hello");
     assert!(not_json.contains("expected a JSON object"), "{not_json}");
     let wrong_length = reset_error_for(br#"{"observation": [1, 2, 3]}"#);
@@ -191,11 +182,7 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
     let step = env.step(&[0.3], &mut obs, &mut []).unwrap();
     first.join().unwrap();
     assert!(step.truncated && !step.terminated && step.reward == 0.0);
-    assert_eq!(
-        obs,
-        [1.0, 1.0],
-        "the final observation is the last one received"
-    );
+    assert_eq!(obs, [1.0, 1.0], "the final observation is the last one received");
 
     // The next episode starts once the simulator is back.
     let second = thread::spawn(move || {
@@ -220,9 +207,7 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
     // A reconnecting client must serve the same env.
     let third = thread::spawn(move || {
         let mut stream = connect(port);
-        stream
-            .write_all(br#"{"actionCount": 3, "observationCount": 2}"#)
-            .unwrap();
+        stream.write_all(br#"{"actionCount": 3, "observationCount": 2}"#).unwrap();
         thread::sleep(Duration::from_millis(200));
     });
     env.step(&[0.1], &mut obs, &mut []).unwrap(); // the second client hung up: truncated
@@ -246,10 +231,7 @@ fn a_hung_client_times_out_with_an_error_naming_the_port() {
     env.reset(None, &mut [0.0]).unwrap();
     let started = std::time::Instant::now();
     let message = error_text(env.step(&[0.0], &mut [0.0], &mut []));
-    assert!(
-        started.elapsed() < Duration::from_millis(1200),
-        "it waited for the timeout only"
-    );
+    assert!(started.elapsed() < Duration::from_millis(1200), "it waited for the timeout only");
     assert!(
         message.contains(&format!("port {port}")) && message.contains("within 0.2 s"),
         "{message}"
@@ -277,18 +259,10 @@ fn binary_frames_round_trip() {
         first.truncate(first.len() - 3); // split mid-frame
         stream.write_all(&first).unwrap();
         thread::sleep(Duration::from_millis(5));
-        stream
-            .write_all(&frame(1, &floats(&[1.5, -2.5]))[first.len()..])
-            .unwrap();
+        stream.write_all(&frame(1, &floats(&[1.5, -2.5]))[first.len()..]).unwrap();
         let mut header = [0u8; 5];
         stream.read_exact(&mut header).unwrap();
-        assert_eq!(
-            (
-                u32::from_le_bytes(header[..4].try_into().unwrap()),
-                header[4]
-            ),
-            (9, 2)
-        );
+        assert_eq!((u32::from_le_bytes(header[..4].try_into().unwrap()), header[4]), (9, 2));
         let mut action = [0u8; 8];
         stream.read_exact(&mut action).unwrap();
         let mut payload = floats(&[3.0, 4.0]);
@@ -303,10 +277,7 @@ fn binary_frames_round_trip() {
     env.reset(None, &mut obs).unwrap();
     assert_eq!(obs, [1.5, -2.5]);
     let step = env.step(&[0.25, -1.0], &mut obs, &mut info).unwrap();
-    assert_eq!(
-        (step.reward, step.terminated, step.truncated),
-        (0.75, true, false)
-    );
+    assert_eq!((step.reward, step.terminated, step.truncated), (0.75, true, false));
     assert_eq!((obs, info), ([3.0, 4.0], [9.0]));
     let action = client.join().unwrap();
     assert_eq!(&action[..4], &0.25f32.to_le_bytes());
@@ -318,10 +289,7 @@ fn binary_frames_round_trip() {
 fn the_java_client_round_trips() {
     let classes = std::env::temp_dir().join(format!("rlx-java-{}", std::process::id()));
     std::fs::create_dir_all(&classes).unwrap();
-    let source = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../clients/java/RlxClient.java"
-    );
+    let source = concat!(env!("CARGO_MANIFEST_DIR"), "/../clients/java/RlxClient.java");
     let compiled = std::process::Command::new("javac")
         .args(["-d", classes.to_str().unwrap(), source])
         .status()
@@ -330,15 +298,8 @@ fn the_java_client_round_trips() {
     for binary in [false, true] {
         let (listener, port) = free_listener();
         let mut java = std::process::Command::new("java");
-        java.args([
-            "-cp",
-            classes.to_str().unwrap(),
-            "RlxClient",
-            "--demo",
-            "--host",
-            "127.0.0.1",
-        ])
-        .args(["--port", &port.to_string()]);
+        java.args(["-cp", classes.to_str().unwrap(), "RlxClient", "--demo", "--host", "127.0.0.1"])
+            .args(["--port", &port.to_string()]);
         if binary {
             java.arg("--binary");
         }
@@ -350,11 +311,7 @@ fn the_java_client_round_trips() {
         for step_index in 1..=7 {
             let action = step_index as f32 * 0.1;
             let step = env.step(&[action], &mut obs, &mut []).unwrap();
-            let in_episode = if step_index <= 5 {
-                step_index
-            } else {
-                step_index - 5
-            };
+            let in_episode = if step_index <= 5 { step_index } else { step_index - 5 };
             assert_eq!(obs, [in_episode as f32, action], "binary {binary}");
             assert!((step.reward - f64::from(action)).abs() < 1e-6);
             assert_eq!(step.truncated, step_index == 5);

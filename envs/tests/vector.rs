@@ -10,15 +10,16 @@ fn rollout(name: &str, nr_envs: usize, threads: usize, steps: usize) -> Vec<Stri
     let discrete = vec_env.spec().action_space.kind() == envs::SpaceKind::Discrete;
     let mut log = vec![format!("{:?}", vec_env.reset().unwrap())];
     for t in 0..steps {
-        let actions: Vec<f32> = (0..nr_envs * action_dim)
-            .map(|i| {
-                if discrete {
-                    ((t + i) % 2) as f32
-                } else {
-                    ((t * 7 + i) % 5) as f32 * 0.5 - 1.0
-                }
-            })
-            .collect();
+        let actions: Vec<f32> =
+            (0..nr_envs * action_dim)
+                .map(|i| {
+                    if discrete {
+                        ((t + i) % 2) as f32
+                    } else {
+                        ((t * 7 + i) % 5) as f32 * 0.5 - 1.0
+                    }
+                })
+                .collect();
         let step = vec_env.step(&actions).unwrap();
         log.push(format!(
             "{:?} {:?} {:?} {:?} {:?} {:?}",
@@ -37,16 +38,8 @@ fn rollout(name: &str, nr_envs: usize, threads: usize, steps: usize) -> Vec<Stri
 fn worker_threads_do_not_change_results() {
     for name in ["cartpole", "pendulum", "acrobot"] {
         let sequential = rollout(name, 5, 1, 600);
-        assert_eq!(
-            sequential,
-            rollout(name, 5, 2, 600),
-            "{name} with 2 threads"
-        );
-        assert_eq!(
-            sequential,
-            rollout(name, 5, 4, 600),
-            "{name} with 4 threads"
-        );
+        assert_eq!(sequential, rollout(name, 5, 2, 600), "{name} with 2 threads");
+        assert_eq!(sequential, rollout(name, 5, 4, 600), "{name} with 4 threads");
     }
 }
 
@@ -77,11 +70,7 @@ fn finished_copies_report_their_next_observation_and_reset() {
         let step = vec_env.step(&[0.5, -0.5]).unwrap();
         let reference_step = reference.step(&[0.5], &mut obs, &mut info).unwrap();
         expected_return += reference_step.reward;
-        assert_eq!(
-            step.next_observations[0..3],
-            obs[..],
-            "step {t}: true next observation"
-        );
+        assert_eq!(step.next_observations[0..3], obs[..], "step {t}: true next observation");
         assert_eq!(step.rewards[0], reference_step.reward as f32);
         if t < 200 {
             assert!(step.episodes.is_empty() && !step.truncated[0]);
@@ -100,10 +89,7 @@ fn finished_copies_report_their_next_observation_and_reset() {
         }
     }
     let step = vec_env.step(&[0.5, -0.5]).unwrap();
-    assert!(
-        step.episodes.is_empty(),
-        "episode counters restart after the reset"
-    );
+    assert!(step.episodes.is_empty(), "episode counters restart after the reset");
 }
 
 #[test]
@@ -132,10 +118,7 @@ fn bad_actions_are_errors_that_name_the_problem() {
     let short = vec_env.step(&[1.0]).unwrap_err().to_string();
     assert!(short.contains("expected 2 actions"), "{short}");
     let invalid = format!("{:#}", vec_env.step(&[1.0, 2.0]).unwrap_err());
-    assert!(
-        invalid.contains("env copy 1") && invalid.contains("Discrete(2)"),
-        "{invalid}"
-    );
+    assert!(invalid.contains("env copy 1") && invalid.contains("Discrete(2)"), "{invalid}");
     let mut pendulum = VecEnv::new("pendulum", 1, 0, 1).unwrap();
     pendulum.reset().unwrap();
     let nan = format!("{:#}", pendulum.step(&[f32::NAN]).unwrap_err());

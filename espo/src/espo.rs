@@ -54,9 +54,7 @@ impl Agent {
     ) -> Result<Agent> {
         let device = Device::Cpu;
         let hidden = hp.nr_hidden_units as usize;
-        let policy = Policy::new(
-            obs_dim, action_dim, discrete, hidden, hp.std_dev, rng, &device,
-        )?;
+        let policy = Policy::new(obs_dim, action_dim, discrete, hidden, hp.std_dev, rng, &device)?;
         let critic = Critic::new(obs_dim, hidden, rng, &device)?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
@@ -122,11 +120,7 @@ impl Agent {
                 (actions, log_probs)
             }
         };
-        Ok(Acting {
-            actions,
-            log_probs,
-            values,
-        })
+        Ok(Acting { actions, log_probs, values })
     }
 
     /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.
@@ -143,8 +137,7 @@ impl Agent {
     }
 
     pub fn values(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
-        self.critic
-            .values(&batch(observations, obs_dim, &self.device)?)
+        self.critic.values(&batch(observations, obs_dim, &self.device)?)
     }
 
     /// Up to `max_epochs` gradient steps, each on a fresh minibatch drawn without replacement from the
@@ -161,11 +154,7 @@ impl Agent {
         let minibatch = (hp.minibatch_size as usize).min(total);
         let (obs_dim, width) = (buffer.obs_dim, buffer.action_width);
         let discrete = matches!(self.policy.head, PolicyHead::Categorical);
-        let action_cols = if discrete {
-            self.policy.action_dim
-        } else {
-            width
-        };
+        let action_cols = if discrete { self.policy.action_dim } else { width };
         let mut metrics = UpdateMetrics::default();
         let (mut obs, mut actions, mut old_log_probs, mut advantages, mut returns) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -205,16 +194,14 @@ impl Agent {
             let policy_gradient_loss = (&ratio * &advantages_t)?.mean_all()?.neg()?;
             let entropy_loss = evaluation.entropy.mean_all()?.neg()?;
             let policy_loss = (&policy_gradient_loss + (&entropy_loss * hp.entropy_coef)?)?;
-            let policy_grad_norm = self
-                .policy_optimizer
-                .minimize(&policy_loss, hp.max_grad_norm)?;
+            let policy_grad_norm =
+                self.policy_optimizer.minimize(&policy_loss, hp.max_grad_norm)?;
 
             // Critic: critic_coef * 0.5 (V - R)^2.
             let values = self.critic.forward(&obs_t)?;
             let critic_loss = ((values - &returns_t)?.sqr()?.mean_all()? * (0.5 * hp.critic_coef))?;
-            let critic_grad_norm = self
-                .critic_optimizer
-                .minimize(&critic_loss, hp.max_grad_norm)?;
+            let critic_grad_norm =
+                self.critic_optimizer.minimize(&critic_loss, hp.max_grad_norm)?;
 
             // The stopping statistic and the KL estimate (r - 1) - log r, from the pre-step ratio.
             let ratios: Vec<f32> = ratio.to_vec1()?;
@@ -224,12 +211,9 @@ impl Agent {
                 DeltaCalcOperator::Mean => deltas.iter().sum::<f64>() / deltas.len() as f64,
                 DeltaCalcOperator::Median => median(&mut deltas),
             };
-            let approx_kl = ratios
-                .iter()
-                .zip(&log_ratios)
-                .map(|(r, l)| f64::from(r - 1.0 - l))
-                .sum::<f64>()
-                / ratios.len() as f64;
+            let approx_kl =
+                ratios.iter().zip(&log_ratios).map(|(r, l)| f64::from(r - 1.0 - l)).sum::<f64>()
+                    / ratios.len() as f64;
             let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
             metrics = UpdateMetrics {
                 policy_gradient_loss: scalar(&policy_gradient_loss)?,
@@ -273,11 +257,7 @@ fn median(values: &mut [f64]) -> f64 {
 fn normalize(values: &mut [f32]) {
     let n = values.len() as f64;
     let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-    let var = values
-        .iter()
-        .map(|&v| (f64::from(v) - mean).powi(2))
-        .sum::<f64>()
-        / n;
+    let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
     let std = var.sqrt() + 1e-8;
     for v in values.iter_mut() {
         *v = ((f64::from(*v) - mean) / std) as f32;
@@ -295,13 +275,16 @@ fn argmax(values: &[f32]) -> usize {
     values
         .iter()
         .enumerate()
-        .fold((0, f32::NEG_INFINITY), |(best, max), (i, &v)| {
-            if v > max {
-                (i, v)
-            } else {
-                (best, max)
-            }
-        })
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |(best, max), (i, &v)| {
+                if v > max {
+                    (i, v)
+                } else {
+                    (best, max)
+                }
+            },
+        )
         .0
 }
 
@@ -309,11 +292,7 @@ fn argmax(values: &[f32]) -> usize {
 /// better than a constant).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     let as_f64: Vec<f64> = returns.iter().map(|&r| f64::from(r)).collect();
-    let residuals: Vec<f64> = returns
-        .iter()
-        .zip(values)
-        .map(|(&r, &v)| f64::from(r - v))
-        .collect();
+    let residuals: Vec<f64> = returns.iter().zip(values).map(|(&r, &v)| f64::from(r - v)).collect();
     let var_returns = variance(&as_f64);
     if var_returns == 0.0 {
         return f64::NAN;

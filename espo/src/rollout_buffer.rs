@@ -97,12 +97,8 @@ impl RolloutBuffer {
                 };
                 let delta = self.rewards[k] + gamma * next_value - self.values[k];
                 let continues = !(self.terminated[k] || self.truncated[k]);
-                let advantage = delta
-                    + if continues {
-                        gamma * gae_lambda * next_advantage[i]
-                    } else {
-                        0.0
-                    };
+                let advantage =
+                    delta + if continues { gamma * gae_lambda * next_advantage[i] } else { 0.0 };
                 self.advantages[k] = advantage;
                 self.returns[k] = advantage + self.values[k];
                 next_advantage[i] = advantage;
@@ -125,11 +121,9 @@ mod tests {
     fn gae_by_hand() {
         let (gamma, lambda) = (0.5f32, 0.5f32);
         let mut buffer = RolloutBuffer::new(3, 1, 1, 1);
-        for (value, reward, terminated, truncated) in [
-            (1.0, 1.0, false, false),
-            (2.0, 1.0, false, true),
-            (3.0, 2.0, true, false),
-        ] {
+        for (value, reward, terminated, truncated) in
+            [(1.0, 1.0, false, false), (2.0, 1.0, false, true), (3.0, 2.0, true, false)]
+        {
             buffer.push_inputs(&[0.0], &[0.0], &[0.0], &[value]);
             buffer.push_outcome(&[reward], &[terminated], &[truncated]);
         }

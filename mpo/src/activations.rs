@@ -114,10 +114,9 @@ fn map_storage(
     f: fn(&[f32]) -> Vec<f32>,
 ) -> candle_core::Result<(CpuStorage, Shape)> {
     match (storage, layout.contiguous_offsets()) {
-        (CpuStorage::F32(values), Some((start, end))) => Ok((
-            CpuStorage::F32(f(&values[start..end])),
-            layout.shape().clone(),
-        )),
+        (CpuStorage::F32(values), Some((start, end))) => {
+            Ok((CpuStorage::F32(f(&values[start..end])), layout.shape().clone()))
+        }
         _ => candle_core::bail!("{name}: needs a contiguous f32 tensor"),
     }
 }
@@ -170,10 +169,7 @@ mod tests {
         }
         for x in (-8_700..=8_800).map(|i| i as f32 * 0.01) {
             let (approx, exact) = (exp_approx(x), x.exp());
-            assert!(
-                ((approx - exact) / exact).abs() < 2e-7,
-                "exp({x}): {approx} vs {exact}"
-            );
+            assert!(((approx - exact) / exact).abs() < 2e-7, "exp({x}): {approx} vs {exact}");
         }
         assert!((elu_approx(-1.0) - (-1.0f32).exp_m1()).abs() < 1e-7 && elu_approx(2.5) == 2.5);
     }
@@ -191,19 +187,9 @@ mod tests {
         for (ours, reference) in cases {
             let a: Vec<f32> = ours.to_vec1().unwrap();
             let b: Vec<f32> = reference.to_vec1().unwrap();
-            assert!(
-                a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6),
-                "{a:?} {b:?}"
-            );
-            let ga: Vec<f32> = ours
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap()
-                .get(&x)
-                .unwrap()
-                .to_vec1()
-                .unwrap();
+            assert!(a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-6), "{a:?} {b:?}");
+            let ga: Vec<f32> =
+                ours.sum_all().unwrap().backward().unwrap().get(&x).unwrap().to_vec1().unwrap();
             let gb: Vec<f32> = reference
                 .sum_all()
                 .unwrap()
@@ -213,10 +199,7 @@ mod tests {
                 .unwrap()
                 .to_vec1()
                 .unwrap();
-            assert!(
-                ga.iter().zip(&gb).all(|(p, q)| (p - q).abs() < 1e-6),
-                "{ga:?} {gb:?}"
-            );
+            assert!(ga.iter().zip(&gb).all(|(p, q)| (p - q).abs() < 1e-6), "{ga:?} {gb:?}");
         }
     }
 }

@@ -161,9 +161,7 @@ mod tests {
     fn matches_candles_own_ops() {
         let (rows, units) = (4, 10);
         let values = |n: usize, s: f32, o: f32| -> Vec<f32> {
-            (0..n)
-                .map(|i| ((i * 37 % 17) as f32 - 8.0) * s + o)
-                .collect()
+            (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * s + o).collect()
         };
         let x = var(values(rows * units, 0.3, 0.2), &[rows, units]);
         let scale = var(values(units, 0.05, 1.0), &[units]);
@@ -172,9 +170,7 @@ mod tests {
             Tensor::from_vec(values(rows * units, 0.2, 0.1), (rows, units), &Device::Cpu).unwrap();
         let reference = {
             let x = x.as_tensor();
-            let centred = x
-                .broadcast_sub(&x.mean_keepdim(D::Minus1).unwrap())
-                .unwrap();
+            let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1).unwrap()).unwrap();
             let variance = centred.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
             centred
                 .broadcast_div(&(variance + EPSILON as f64).unwrap().sqrt().unwrap())
@@ -186,10 +182,8 @@ mod tests {
                 .tanh()
                 .unwrap()
         };
-        let ours = x
-            .as_tensor()
-            .apply_op3(scale.as_tensor(), shift.as_tensor(), LayerNormTanh)
-            .unwrap();
+        let ours =
+            x.as_tensor().apply_op3(scale.as_tensor(), shift.as_tensor(), LayerNormTanh).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
             let (a, b) = (
                 a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
@@ -199,16 +193,9 @@ mod tests {
         };
         assert!(close(&ours, &reference));
         let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
-        let (g1, g2) = (
-            loss(&ours).backward().unwrap(),
-            loss(&reference).backward().unwrap(),
-        );
+        let (g1, g2) = (loss(&ours).backward().unwrap(), loss(&reference).backward().unwrap());
         for v in [&x, &scale, &shift] {
-            assert!(
-                close(g1.get(v).unwrap(), g2.get(v).unwrap()),
-                "gradient of {:?}",
-                v.dims()
-            );
+            assert!(close(g1.get(v).unwrap(), g2.get(v).unwrap()), "gradient of {:?}", v.dims());
         }
     }
 }

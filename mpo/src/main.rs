@@ -87,15 +87,9 @@ fn resumed_config(
     let mut config: Config = serde_json::from_value(saved["config"].clone())
         .with_context(|| format!("reading {}", path.display()))?;
     config.hp = checkpoint::merge_hyperparameters(&config.hp, &current.hp, matches)?;
-    let names: Vec<String> = run_dir
-        .iter()
-        .map(|c| c.to_string_lossy().into_owned())
-        .collect();
+    let names: Vec<String> = run_dir.iter().map(|c| c.to_string_lossy().into_owned()).collect();
     let [.., project, exp, run] = names.as_slice() else {
-        bail!(
-            "{} is not of the form <runs>/<project>/<experiment>/<run>",
-            run_dir.display()
-        );
+        bail!("{} is not of the form <runs>/<project>/<experiment>/<run>", run_dir.display());
     };
     config.run.runs_dir = run_dir
         .parent()
@@ -103,11 +97,8 @@ fn resumed_config(
         .and_then(|p| p.parent())
         .unwrap_or(std::path::Path::new("."))
         .to_path_buf();
-    (
-        config.run.project_name,
-        config.run.exp_name,
-        config.run.run_name,
-    ) = (project.clone(), exp.clone(), run.clone());
+    (config.run.project_name, config.run.exp_name, config.run.run_name) =
+        (project.clone(), exp.clone(), run.clone());
     config.resume = Some(run_dir.to_path_buf());
     config.mode = Mode::Train;
     Ok(config)
@@ -131,17 +122,9 @@ fn to_env(
 ) {
     let dim = low.len();
     for (i, (&a, o)) in actions.iter().zip(out.iter_mut()).enumerate() {
-        let a = if hp.action_clipping {
-            a.clamp(-1.0, 1.0)
-        } else {
-            a
-        };
+        let a = if hp.action_clipping { a.clamp(-1.0, 1.0) } else { a };
         let (lo, hi) = (low[i % dim], high[i % dim]);
-        *o = if hp.action_rescaling {
-            lo + (a + 1.0) * 0.5 * (hi - lo)
-        } else {
-            a
-        };
+        *o = if hp.action_rescaling { lo + (a + 1.0) * 0.5 * (hi - lo) } else { a };
     }
 }
 
@@ -162,10 +145,8 @@ fn make_agent(
     rng: &mut ChaCha8Rng,
 ) -> Result<(Agent, Option<ObservationNormalizer>)> {
     let agent = Agent::new(&config.hp, obs_dim, action_dim, rng)?;
-    let mut normalizer = config
-        .hp
-        .enable_observation_normalization
-        .then(|| ObservationNormalizer::new(obs_dim));
+    let mut normalizer =
+        config.hp.enable_observation_normalization.then(|| ObservationNormalizer::new(obs_dim));
     if let Some(dir) = &config.load_model {
         let info = checkpoint::read_info(dir)?;
         if (info.obs_dim, info.action_dim) != (obs_dim, action_dim) {
@@ -198,11 +179,8 @@ fn train(config: &Config) -> Result<()> {
     envs::require_vector_observations(&spec, "mpo")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "mpo")?;
     let bounds = action_bounds(&spec.action_space, &spec.id)?;
-    let (obs_dim, action_dim, nr_envs) = (
-        spec.observation_space.flat_dim(),
-        spec.action_space.flat_dim(),
-        vec_env.nr_envs(),
-    );
+    let (obs_dim, action_dim, nr_envs) =
+        (spec.observation_space.flat_dim(), spec.action_space.flat_dim(), vec_env.nr_envs());
     if hp.batch_size == 0 || hp.buffer_size < hp.batch_size {
         bail!(
             "--buffer-size ({}) must hold at least one batch (--batch-size {})",
@@ -215,15 +193,11 @@ fn train(config: &Config) -> Result<()> {
     let (mut agent, mut obs_normalizer) =
         make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)?;
     let mut buffer = ReplayBuffer::new(hp.buffer_size as usize, obs_dim, action_dim);
-    let mut collectors: Vec<NStepCollector> = (0..nr_envs)
-        .map(|_| NStepCollector::new(hp.n_steps as usize, hp.gamma, obs_dim))
-        .collect();
+    let mut collectors: Vec<NStepCollector> =
+        (0..nr_envs).map(|_| NStepCollector::new(hp.n_steps as usize, hp.gamma, obs_dim)).collect();
     let mut batch = Batch::default();
     let (mut logger, resumed) = match &config.resume {
-        None => (
-            Logger::create(&config.run, config, hp.total_timesteps)?,
-            None,
-        ),
+        None => (Logger::create(&config.run, config, hp.total_timesteps)?, None),
         Some(run_dir) => {
             let state = resume(run_dir, config, &mut agent, &mut buffer)?;
             obs_normalizer =
@@ -243,11 +217,7 @@ fn train(config: &Config) -> Result<()> {
             rng = state.rng()?;
             // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
             vec_env.set_seed(config.seed + state.global_step);
-            (
-                state.global_step,
-                state.nr_updates,
-                state.best_recent_return,
-            )
+            (state.global_step, state.nr_updates, state.best_recent_return)
         }
     };
     let models = logger.run_dir().join("models");
@@ -266,9 +236,8 @@ fn train(config: &Config) -> Result<()> {
     let next_multiple = |frequency: u64| (global_step / frequency.max(1) + 1) * frequency.max(1);
     let mut next_log = next_multiple(hp.logging_frequency);
     let mut next_latest = next_multiple(config.save_latest_frequency);
-    let mut next_eval = u64::try_from(hp.evaluation_frequency)
-        .map(next_multiple)
-        .unwrap_or(u64::MAX);
+    let mut next_eval =
+        u64::try_from(hp.evaluation_frequency).map(next_multiple).unwrap_or(u64::MAX);
     let (mut acting_time, mut optimizing_time) = (0.0, 0.0);
 
     // What a saved model says about itself.
@@ -295,9 +264,7 @@ fn train(config: &Config) -> Result<()> {
         if learning {
             policy_actions = agent.act(&normalized_observations, obs_dim, &mut rng)?;
         } else {
-            policy_actions
-                .iter_mut()
-                .for_each(|a| *a = rng.random_range(-1.0..=1.0));
+            policy_actions.iter_mut().for_each(|a| *a = rng.random_range(-1.0..=1.0));
         }
         to_env(&policy_actions, &bounds, hp, &mut env_actions);
         let step = match vec_env.step(&env_actions) {
@@ -362,17 +329,8 @@ fn train(config: &Config) -> Result<()> {
             let remaining = 1.0 - global_step as f64 / hp.total_timesteps as f64;
             agent.set_learning_rates(
                 hp.agent_learning_rate
-                    * if hp.anneal_agent_learning_rate {
-                        remaining
-                    } else {
-                        1.0
-                    },
-                hp.dual_learning_rate
-                    * if hp.anneal_dual_learning_rate {
-                        remaining
-                    } else {
-                        1.0
-                    },
+                    * if hp.anneal_agent_learning_rate { remaining } else { 1.0 },
+                hp.dual_learning_rate * if hp.anneal_dual_learning_rate { remaining } else { 1.0 },
             );
             buffer.sample(hp.batch_size as usize, &mut rng, &mut batch);
             normalized(&obs_normalizer, &mut batch.observations);
@@ -554,20 +512,12 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     let spec = env.spec().clone();
     envs::require_vector_observations(&spec, "mpo")?;
     envs::require_action_space(&spec, SpaceKind::Continuous, "mpo")?;
-    let (obs_dim, action_dim) = (
-        spec.observation_space.flat_dim(),
-        spec.action_space.flat_dim(),
-    );
+    let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let (agent, obs_normalizer) = make_agent(config, &spec.id, obs_dim, action_dim, &mut rng)
         .with_context(|| format!("loading {}", dir.display()))?;
-    let returns = evaluate(
-        &agent,
-        &obs_normalizer,
-        env.as_mut(),
-        config.nr_test_episodes,
-        config.seed,
-    )?;
+    let returns =
+        evaluate(&agent, &obs_normalizer, env.as_mut(), config.nr_test_episodes, config.seed)?;
     for (i, r) in returns.iter().enumerate() {
         println!("Episode {} - Return: {r}", i + 1);
     }

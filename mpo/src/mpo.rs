@@ -122,21 +122,12 @@ impl Agent {
         let device = Device::Cpu;
         let hidden = hp.nr_hidden_units as usize;
         if hp.v_min >= hp.v_max {
-            anyhow::bail!(
-                "--v-min ({}) must be below --v-max ({})",
-                hp.v_min,
-                hp.v_max
-            );
+            anyhow::bail!("--v-min ({}) must be below --v-max ({})", hp.v_min, hp.v_max);
         }
         let scales = (hp.policy_init_scale, hp.policy_min_scale);
         let policy = Policy::new(obs_dim, action_dim, hidden, scales, rng, &device)?;
-        let critic = Critic::new(
-            obs_dim,
-            action_dim,
-            (hidden, hp.nr_atoms as usize),
-            rng,
-            &device,
-        )?;
+        let critic =
+            Critic::new(obs_dim, action_dim, (hidden, hp.nr_atoms as usize), rng, &device)?;
         let constant = |value: f64, n: usize| -> Result<Var> {
             Ok(Var::from_tensor(&Tensor::full(value as f32, n, &device)?)?)
         };
@@ -170,9 +161,8 @@ impl Agent {
 
     /// Standard normal noise of the given shape, from the run's seeded generator.
     fn noise(&self, shape: (usize, usize, usize), rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> = (0..shape.0 * shape.1 * shape.2)
-            .map(|_| rng.sample(StandardNormal))
-            .collect();
+        let values: Vec<f32> =
+            (0..shape.0 * shape.1 * shape.2).map(|_| rng.sample(StandardNormal)).collect();
         Ok(Tensor::from_vec(values, shape, &self.device)?)
     }
 
@@ -180,21 +170,14 @@ impl Agent {
     pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim, &self.device)?;
         let (mean, std) = self.acting_policy.forward(&obs)?;
-        let noise = self
-            .noise((1, obs.dim(0)?, self.action_dim), rng)?
-            .squeeze(0)?;
+        let noise = self.noise((1, obs.dim(0)?, self.action_dim), rng)?.squeeze(0)?;
         Ok((mean + (std * noise)?)?.flatten_all()?.to_vec1()?)
     }
 
     /// Evaluation: the acting policy's mean.
     pub fn act_deterministic(&self, obs: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim, &self.device)?;
-        Ok(self
-            .acting_policy
-            .forward(&obs)?
-            .0
-            .flatten_all()?
-            .to_vec1()?)
+        Ok(self.acting_policy.forward(&obs)?.0.flatten_all()?.to_vec1()?)
     }
 
     pub fn hyperparameters(&self) -> &Hyperparameters {
@@ -229,19 +212,15 @@ impl Agent {
     ) -> Result<Tensor> {
         let states = mean.dim(0)?;
         let noise = self.noise((samples, states, self.action_dim), rng)?;
-        Ok(noise
-            .broadcast_mul(&std.unsqueeze(0)?)?
-            .broadcast_add(&mean.unsqueeze(0)?)?
-            .detach())
+        Ok(noise.broadcast_mul(&std.unsqueeze(0)?)?.broadcast_add(&mean.unsqueeze(0)?)?.detach())
     }
 
     /// The target critic's expected return E[Z(s, a)] for (samples, states, A) actions at each state:
     /// (samples, states), without gradients.
     fn target_q(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
         let (samples, states, atoms) = (actions.dim(0)?, actions.dim(1)?, self.support.len());
-        let probabilities = self
-            .target_probabilities(obs, actions)?
-            .reshape((samples * states, atoms))?;
+        let probabilities =
+            self.target_probabilities(obs, actions)?.reshape((samples * states, atoms))?;
         let expected = probabilities.matmul(&self.support_tensor.reshape((atoms, 1))?)?;
         Ok(expected.reshape((samples, states))?.detach())
     }
@@ -256,10 +235,7 @@ impl Agent {
             .reshape((samples * states, obs_dim))?;
         let flat_actions =
             self.critic_actions(&actions.reshape((samples * states, self.action_dim))?)?;
-        let logits = self
-            .target_critic
-            .logits(&repeated, &flat_actions)?
-            .detach();
+        let logits = self.target_critic.logits(&repeated, &flat_actions)?.detach();
         let probabilities = log_softmax(&logits)?.apply_op1(Exp)?;
         Ok(probabilities.reshape((samples, states, self.support.len()))?)
     }
@@ -271,10 +247,8 @@ impl Agent {
         let (v_min, v_max) = (self.hp.v_min as f32, self.hp.v_max as f32);
         let spacing = (v_max - v_min) / (atoms - 1) as f32;
         let mut projected = vec![0.0f32; probabilities.len()];
-        for (row, (out, p)) in projected
-            .chunks_exact_mut(atoms)
-            .zip(probabilities.chunks_exact(atoms))
-            .enumerate()
+        for (row, (out, p)) in
+            projected.chunks_exact_mut(atoms).zip(probabilities.chunks_exact(atoms)).enumerate()
         {
             for (z, &mass) in self.support.iter().zip(p) {
                 let target = (rewards[row] + discounts[row] * z).clamp(v_min, v_max);
@@ -324,19 +298,15 @@ impl Agent {
         )?;
         let logits = self.critic.logits(&obs, &self.critic_actions(&actions)?)?;
         let log_probabilities = log_softmax(&logits)?;
-        let critic_loss = (target * &log_probabilities)?
-            .sum(D::Minus1)?
-            .mean_all()?
-            .neg()?;
+        let critic_loss = (target * &log_probabilities)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let current_q_mean = log_probabilities
             .apply_op1(Exp)?
             .broadcast_mul(&self.support_tensor)?
             .sum(D::Minus1)?
             .mean_all()?
             .to_scalar::<f32>()?;
-        let critic_grad_norm = self
-            .critic_optimizer
-            .minimize(&critic_loss, self.hp.max_grad_norm)?;
+        let critic_grad_norm =
+            self.critic_optimizer.minimize(&critic_loss, self.hp.max_grad_norm)?;
 
         // E-step on s and s': weights of target-policy samples by exp(Q / eta), plus Acme's out-of-bound
         // penalty, whose own temperature weights samples by how far they leave [-1, 1].
@@ -365,10 +335,7 @@ impl Agent {
         let log_prob_fixed_std = gaussian_log_prob(&sampled, &mean, &target_std)?;
         let log_prob_fixed_mean = gaussian_log_prob(&sampled, &target_mean, &std)?;
         let loss_policy_mean = (&weights * log_prob_fixed_std)?.sum(0)?.mean_all()?.neg()?;
-        let loss_policy_std = (&weights * log_prob_fixed_mean)?
-            .sum(0)?
-            .mean_all()?
-            .neg()?;
+        let loss_policy_std = (&weights * log_prob_fixed_mean)?.sum(0)?.mean_all()?.neg()?;
         // Per action dimension, averaged over states: KL(target || fixed-std) and KL(target || fixed-mean).
         let target_var = target_std.sqr()?;
         let kl_mean = ((&mean - &target_mean)?.sqr()? / (&target_var * 2.0)?)?.mean(0)?;
@@ -380,23 +347,15 @@ impl Agent {
         let loss_kl = ((alpha_mean.detach() * &kl_mean)?.sum_all()?
             + (alpha_std.detach() * &kl_std)?.sum_all()?)?;
         let loss_alpha = ((&alpha_mean
-            * kl_mean
-                .detach()
-                .affine(-1.0, self.hp.epsilon_parametric_mu)?)?
+            * kl_mean.detach().affine(-1.0, self.hp.epsilon_parametric_mu)?)?
         .sum_all()?
-            + (&alpha_std
-                * kl_std
-                    .detach()
-                    .affine(-1.0, self.hp.epsilon_parametric_sigma)?)?
-            .sum_all()?)?;
+            + (&alpha_std * kl_std.detach().affine(-1.0, self.hp.epsilon_parametric_sigma)?)?
+                .sum_all()?)?;
         let actor_loss = ((loss_policy_mean + loss_policy_std)? + loss_kl)?;
         let dual_loss = ((&loss_eta + loss_penalty)? + &loss_alpha)?;
-        let policy_grad_norm = self
-            .policy_optimizer
-            .minimize(&actor_loss, self.hp.max_grad_norm)?;
-        let dual_grad_norm = self
-            .dual_optimizer
-            .minimize(&dual_loss, self.hp.max_grad_norm)?;
+        let policy_grad_norm =
+            self.policy_optimizer.minimize(&actor_loss, self.hp.max_grad_norm)?;
+        let dual_grad_norm = self.dual_optimizer.minimize(&dual_loss, self.hp.max_grad_norm)?;
         self.clamp_duals()?;
 
         let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
@@ -427,10 +386,7 @@ impl Agent {
     fn clamp_duals(&self) -> Result<()> {
         let floors = [
             (&self.duals.log_eta, self.hp.min_log_temperature),
-            (
-                &self.duals.log_penalty_temperature,
-                self.hp.min_log_temperature,
-            ),
+            (&self.duals.log_penalty_temperature, self.hp.min_log_temperature),
             (&self.duals.log_alpha_mean, self.hp.min_log_alpha),
             (&self.duals.log_alpha_stddev, self.hp.min_log_alpha),
         ];
@@ -481,15 +437,9 @@ mod tests {
         ];
         let projected = agent.project(&probabilities, &[0.25, 0.0, 10.0], &[0.5, 1.0, 0.5]);
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
-        assert!(
-            close(&projected[0..5], &[0.0, 0.0, 0.75, 0.25, 0.0]),
-            "{projected:?}"
-        );
+        assert!(close(&projected[0..5], &[0.0, 0.0, 0.75, 0.25, 0.0]), "{projected:?}");
         assert!(close(&projected[5..10], &[0.2; 5]), "{projected:?}");
-        assert!(
-            close(&projected[10..15], &[0.0, 0.0, 0.0, 0.0, 1.0]),
-            "{projected:?}"
-        );
+        assert!(close(&projected[10..15], &[0.0, 0.0, 0.0, 0.0, 1.0]), "{projected:?}");
     }
 
     /// The E-step's weights are a softmax over the samples of each state; with epsilon 0 the temperature's

@@ -30,10 +30,7 @@ impl Linear {
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let weight = Tensor::from_vec(uniform(inputs * outputs), (inputs, outputs), device)?;
         let bias = Tensor::from_vec(uniform(outputs), outputs, device)?;
-        Ok(Linear {
-            weight: Var::from_tensor(&weight)?,
-            bias: Var::from_tensor(&bias)?,
-        })
+        Ok(Linear { weight: Var::from_tensor(&weight)?, bias: Var::from_tensor(&bias)? })
     }
 
     /// Weights ~ U(-limit, limit) with limit = sqrt(3 scale / fan_in) (Haiku's VarianceScaling(scale)),
@@ -46,9 +43,8 @@ impl Linear {
         device: &Device,
     ) -> Result<Linear> {
         let limit = (3.0 * scale / inputs as f64).sqrt() as f32;
-        let weights: Vec<f32> = (0..inputs * outputs)
-            .map(|_| rng.random_range(-limit..limit))
-            .collect();
+        let weights: Vec<f32> =
+            (0..inputs * outputs).map(|_| rng.random_range(-limit..limit)).collect();
         Ok(Linear {
             weight: Var::from_tensor(&Tensor::from_vec(weights, (inputs, outputs), device)?)?,
             bias: Var::zeros(outputs, DType::F32, device)?,
@@ -114,10 +110,7 @@ impl Torso {
     fn from_vars(vars: &[Var]) -> Torso {
         Torso {
             input: linear_from(&vars[0..2]),
-            norm: LayerNorm {
-                scale: vars[2].clone(),
-                shift: vars[3].clone(),
-            },
+            norm: LayerNorm { scale: vars[2].clone(), shift: vars[3].clone() },
             hidden: vec![linear_from(&vars[4..6]), linear_from(&vars[6..8])],
         }
     }
@@ -142,9 +135,7 @@ pub fn copy_vars(target: &[Var], source: &[Var]) -> Result<()> {
 
 /// Fresh variables holding copies of `vars`' values.
 fn duplicate_vars(vars: &[Var]) -> Result<Vec<Var>> {
-    vars.iter()
-        .map(|v| Ok(Var::from_tensor(&v.as_tensor().copy()?)?))
-        .collect()
+    vars.iter().map(|v| Ok(Var::from_tensor(&v.as_tensor().copy()?)?)).collect()
 }
 
 /// A Gaussian policy with a diagonal covariance: mean and standard deviation heads on the torso, std =
@@ -169,13 +160,7 @@ impl Policy {
         let torso = Torso::new(obs_dim, hidden, rng, device)?;
         // Acme's heads start near zero (variance scaling 1e-4): mean ~0 and std ~init_scale everywhere.
         let small = |rng: &mut ChaCha8Rng| Linear::scaled(hidden, action_dim, 1e-4, rng, device);
-        Ok(Policy {
-            torso,
-            mean: small(rng)?,
-            scale: small(rng)?,
-            init_scale,
-            min_scale,
-        })
+        Ok(Policy { torso, mean: small(rng)?, scale: small(rng)?, init_scale, min_scale })
     }
 
     /// Mean and standard deviation, each (batch, action_dim).
@@ -255,26 +240,16 @@ impl Critic {
     /// A copy whose weights are separate variables (the target critic).
     pub fn duplicate(&self) -> Result<Critic> {
         let vars = duplicate_vars(&self.vars())?;
-        Ok(Critic {
-            torso: Torso::from_vars(&vars[..8]),
-            head: linear_from(&vars[8..10]),
-        })
+        Ok(Critic { torso: Torso::from_vars(&vars[..8]), head: linear_from(&vars[8..10]) })
     }
 }
 
 /// A layer from its (weight, bias) variables.
 fn linear_from(vars: &[Var]) -> Linear {
-    Linear {
-        weight: vars[0].clone(),
-        bias: vars[1].clone(),
-    }
+    Linear { weight: vars[0].clone(), bias: vars[1].clone() }
 }
 
 /// Makes an (rows, cols) f32 tensor from a flat slice.
 pub fn batch(values: &[f32], cols: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        values,
-        (values.len() / cols, cols),
-        device,
-    )?)
+    Ok(Tensor::from_slice(values, (values.len() / cols, cols), device)?)
 }

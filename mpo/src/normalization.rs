@@ -18,11 +18,7 @@ pub struct RunningMeanStd {
 impl RunningMeanStd {
     pub fn new(dim: usize) -> RunningMeanStd {
         // A tiny prior count keeps the first update well defined (and equal to the batch's statistics).
-        RunningMeanStd {
-            mean: vec![0.0; dim],
-            var: vec![1.0; dim],
-            count: 1e-4,
-        }
+        RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
     }
 
     /// Folds in a batch of rows (`values.len()` a multiple of the dimension).
@@ -56,9 +52,7 @@ pub struct ObservationNormalizer {
 
 impl ObservationNormalizer {
     pub fn new(dim: usize) -> ObservationNormalizer {
-        ObservationNormalizer {
-            stats: RunningMeanStd::new(dim),
-        }
+        ObservationNormalizer { stats: RunningMeanStd::new(dim) }
     }
 
     /// Normalises `obs` (rows of the statistics' dimension) in place with the current statistics.
@@ -79,9 +73,7 @@ mod tests {
     /// Batch-by-batch statistics equal those of all the data at once.
     #[test]
     fn running_statistics_match_the_whole_data() {
-        let data: Vec<f32> = (0..60)
-            .map(|i| ((i * 7919) % 101) as f32 * 0.1 - 3.0)
-            .collect();
+        let data: Vec<f32> = (0..60).map(|i| ((i * 7919) % 101) as f32 * 0.1 - 3.0).collect();
         let mut stats = RunningMeanStd::new(2);
         for chunk in data.chunks(10) {
             stats.update(chunk);
@@ -90,11 +82,7 @@ mod tests {
             let column: Vec<f64> = data.iter().skip(d).step_by(2).map(|&v| v as f64).collect();
             let mean = column.iter().sum::<f64>() / 30.0;
             let var = column.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 30.0;
-            assert!(
-                (stats.mean[d] - mean).abs() < 1e-4,
-                "{} {mean}",
-                stats.mean[d]
-            );
+            assert!((stats.mean[d] - mean).abs() < 1e-4, "{} {mean}", stats.mean[d]);
             assert!((stats.var[d] - var).abs() < 1e-3, "{} {var}", stats.var[d]);
         }
     }
@@ -105,9 +93,6 @@ mod tests {
         normalizer.stats.update(&[1.0, 3.0]); // mean 2, std 1
         let mut obs = [2.0, 3.0, 1000.0];
         normalizer.normalize(&mut obs);
-        assert!(
-            (obs[0]).abs() < 1e-4 && (obs[1] - 1.0).abs() < 1e-3 && obs[2] == 10.0,
-            "{obs:?}"
-        );
+        assert!((obs[0]).abs() < 1e-4 && (obs[1] - 1.0).abs() < 1e-3 && obs[2] == 10.0, "{obs:?}");
     }
 }

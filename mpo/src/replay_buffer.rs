@@ -81,11 +81,7 @@ impl ReplayBuffer {
     /// The stored transitions as named (rows, width) arrays, for checkpoints.
     pub fn to_arrays(&self) -> Vec<SavedArray<'_>> {
         let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
-        let array = |name, values, width| SavedArray {
-            name,
-            values,
-            width,
-        };
+        let array = |name, values, width| SavedArray { name, values, width };
         vec![
             array("observations", &self.observations[..n * o], o),
             array("next_observations", &self.next_observations[..n * o], o),
@@ -114,10 +110,7 @@ impl ReplayBuffer {
             };
             let n = values.len() / width.max(1);
             if n > self.capacity || *len.get_or_insert(n) != n {
-                anyhow::bail!(
-                    "saved replay buffer does not fit --buffer-size {}",
-                    self.capacity
-                );
+                anyhow::bail!("saved replay buffer does not fit --buffer-size {}", self.capacity);
             }
             target[..values.len()].copy_from_slice(values);
         }
@@ -136,15 +129,9 @@ impl ReplayBuffer {
         batch.discounts.clear();
         for _ in 0..size {
             let i = rng.random_range(0..self.len);
-            batch
-                .observations
-                .extend_from_slice(&self.observations[i * o..(i + 1) * o]);
-            batch
-                .next_observations
-                .extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
-            batch
-                .actions
-                .extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            batch.observations.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
+            batch.next_observations.extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
+            batch.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             batch.rewards.push(self.rewards[i]);
             batch.discounts.push(self.discounts[i]);
         }
@@ -228,13 +215,7 @@ mod tests {
         let mut buffer = ReplayBuffer::new(3, 1, 1);
         for t in 0..5 {
             let value = t as f32;
-            buffer.push(
-                &[value],
-                &[value],
-                value,
-                &[value + 0.5],
-                if t == 4 { 0.0 } else { 0.99 },
-            );
+            buffer.push(&[value], &[value], value, &[value + 0.5], if t == 4 { 0.0 } else { 0.99 });
         }
         assert_eq!(buffer.len(), 3);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -267,19 +248,9 @@ mod tests {
         // Episode 2: one step that terminates.
         collector.push(&mut buffer, (&[10.0], &[0.0], 16.0), &[11.0], true, true);
         let arrays = buffer.to_arrays();
-        let get = |name: &str| {
-            arrays
-                .iter()
-                .find(|a| a.name == name)
-                .unwrap()
-                .values
-                .to_vec()
-        };
+        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_vec();
         assert_eq!(get("observations"), [0.0, 1.0, 2.0, 3.0, 10.0]);
-        assert_eq!(
-            get("rewards"),
-            [1.0 + 1.0 + 1.0, 2.0 + 2.0 + 2.0, 4.0 + 4.0, 8.0, 16.0]
-        );
+        assert_eq!(get("rewards"), [1.0 + 1.0 + 1.0, 2.0 + 2.0 + 2.0, 4.0 + 4.0, 8.0, 16.0]);
         assert_eq!(get("next_observations"), [3.0, 4.0, 4.0, 4.0, 11.0]);
         assert_eq!(get("discounts"), [0.125, 0.125, 0.25, 0.5, 0.0]);
     }

@@ -83,15 +83,9 @@ fn resumed_config(run_dir: &Path, current: &Config, matches: &clap::ArgMatches) 
     let mut config: Config = serde_json::from_value(saved["config"].clone())
         .with_context(|| format!("reading {}", path.display()))?;
     config.hp = checkpoint::merge_hyperparameters(&config.hp, &current.hp, matches)?;
-    let names: Vec<String> = run_dir
-        .iter()
-        .map(|c| c.to_string_lossy().into_owned())
-        .collect();
+    let names: Vec<String> = run_dir.iter().map(|c| c.to_string_lossy().into_owned()).collect();
     let [.., project, exp, run] = names.as_slice() else {
-        bail!(
-            "{} is not of the form <runs>/<project>/<experiment>/<run>",
-            run_dir.display()
-        );
+        bail!("{} is not of the form <runs>/<project>/<experiment>/<run>", run_dir.display());
     };
     config.run.runs_dir = run_dir
         .parent()
@@ -99,11 +93,8 @@ fn resumed_config(run_dir: &Path, current: &Config, matches: &clap::ArgMatches) 
         .and_then(|p| p.parent())
         .unwrap_or(Path::new("."))
         .to_path_buf();
-    (
-        config.run.project_name,
-        config.run.exp_name,
-        config.run.run_name,
-    ) = (project.clone(), exp.clone(), run.clone());
+    (config.run.project_name, config.run.exp_name, config.run.run_name) =
+        (project.clone(), exp.clone(), run.clone());
     config.resume = Some(run_dir.to_path_buf());
     config.mode = Mode::Train;
     Ok(config)
@@ -167,16 +158,10 @@ fn make_agent(
     rng: &mut ChaCha8Rng,
 ) -> Result<(Agent, Option<ObservationNormalizer>)> {
     let obs_dim = spec.observation_space.flat_dim();
-    let (outputs, discrete) = (
-        actions.policy_outputs(),
-        matches!(actions, ActionSpace::Discrete { .. }),
-    );
+    let (outputs, discrete) =
+        (actions.policy_outputs(), matches!(actions, ActionSpace::Discrete { .. }));
     let image = match spec.observation_space {
-        Space::Image {
-            channels,
-            height,
-            width,
-        } => {
+        Space::Image { channels, height, width } => {
             if config.hp.normalize_observations {
                 bail!(
                     "env `{}` has image observations: the CNN scales pixels by 1/255 itself, drop --normalize-observations",
@@ -188,10 +173,8 @@ fn make_agent(
         _ => None,
     };
     let agent = Agent::new(&config.hp, obs_dim, image, outputs, discrete, rng)?;
-    let mut normalizer = config
-        .hp
-        .normalize_observations
-        .then(|| ObservationNormalizer::new(obs_dim));
+    let mut normalizer =
+        config.hp.normalize_observations.then(|| ObservationNormalizer::new(obs_dim));
     if let Some(dir) = &config.load_model {
         let info = checkpoint::read_info(dir)?;
         if (info.obs_dim, info.action_dim, info.discrete) != (obs_dim, outputs, discrete) {
@@ -225,11 +208,8 @@ fn train(config: &Config) -> Result<()> {
     let mut vec_env = config.env.make_vec(config.seed)?;
     let spec = vec_env.spec().clone();
     let action_space = ActionSpace::of(&spec)?;
-    let (obs_dim, width, nr_envs) = (
-        spec.observation_space.flat_dim(),
-        action_space.width(),
-        vec_env.nr_envs(),
-    );
+    let (obs_dim, width, nr_envs) =
+        (spec.observation_space.flat_dim(), action_space.width(), vec_env.nr_envs());
     let rollout_size = hp.nr_steps as usize * nr_envs;
     if hp.minibatch_size as usize > rollout_size
         || !rollout_size.is_multiple_of(hp.minibatch_size as usize)
@@ -243,14 +223,10 @@ fn train(config: &Config) -> Result<()> {
 
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let (mut agent, mut obs_normalizer) = make_agent(config, &spec, &action_space, &mut rng)?;
-    let mut reward_normalizer = hp
-        .normalize_rewards
-        .then(|| RewardNormalizer::new(nr_envs, hp.gamma));
+    let mut reward_normalizer =
+        hp.normalize_rewards.then(|| RewardNormalizer::new(nr_envs, hp.gamma));
     let (mut logger, resumed) = match &config.resume {
-        None => (
-            Logger::create(&config.run, config, hp.total_timesteps)?,
-            None,
-        ),
+        None => (Logger::create(&config.run, config, hp.total_timesteps)?, None),
         Some(run_dir) => {
             let latest = run_dir.join("models/latest");
             let state = checkpoint::load_latest(&latest, &mut agent)?;
@@ -281,12 +257,7 @@ fn train(config: &Config) -> Result<()> {
                 rng = state.rng()?;
                 // The copies' episodes cannot be restored: they start afresh, seeded past the original seeds.
                 vec_env.set_seed(config.seed + state.global_step);
-                (
-                    state.global_step,
-                    state.nr_updates,
-                    state.nr_iterations,
-                    state.best_recent_return,
-                )
+                (state.global_step, state.nr_updates, state.nr_iterations, state.best_recent_return)
             }
         };
     let models = logger.run_dir().join("models");
@@ -336,12 +307,7 @@ fn train(config: &Config) -> Result<()> {
         buffer.clear();
         while !buffer.is_full() {
             let acting = agent.act(&observations, obs_dim, &mut rng)?;
-            buffer.push_inputs(
-                &observations,
-                &acting.actions,
-                &acting.log_probs,
-                &acting.values,
-            );
+            buffer.push_inputs(&observations, &acting.actions, &acting.log_probs, &acting.values);
             action_space.to_env(&acting.actions, &mut env_actions);
             let step = match vec_env.step(&env_actions) {
                 Ok(step) => step,
@@ -409,10 +375,7 @@ fn train(config: &Config) -> Result<()> {
         let started = Instant::now();
         let last_values = agent.values(&observations, obs_dim)?;
         buffer.compute_advantages(&last_values, hp.gamma as f32, hp.gae_lambda as f32);
-        logger.add(
-            "time/calc_adv_and_return_time",
-            started.elapsed().as_secs_f64(),
-        );
+        logger.add("time/calc_adv_and_return_time", started.elapsed().as_secs_f64());
 
         // Learn: nr_epochs over the rollout in minibatches.
         let started = Instant::now();
@@ -498,9 +461,8 @@ fn train(config: &Config) -> Result<()> {
         }
         logger.write(global_step)?;
     }
-    let last_10 = logger
-        .mean_of_last_returns(10)
-        .map_or("no episode ended".into(), |r| format!("{r:.2}"));
+    let last_10 =
+        logger.mean_of_last_returns(10).map_or("no episode ended".into(), |r| format!("{r:.2}"));
     log_line(&format!(
         "done: {global_step} steps, {nr_iterations} iterations, {nr_updates} updates; mean return of the last 10 episodes: {last_10}; run folder {}",
         logger.run_dir().display()
@@ -578,13 +540,8 @@ fn test(config: &Config, save_model_given: bool) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let (agent, normalizer) = make_agent(config, &spec, &action_space, &mut rng)
         .with_context(|| format!("loading {}", dir.display()))?;
-    let returns = evaluate(
-        &agent,
-        normalizer.as_ref(),
-        env.as_mut(),
-        config.nr_test_episodes,
-        config.seed,
-    )?;
+    let returns =
+        evaluate(&agent, normalizer.as_ref(), env.as_mut(), config.nr_test_episodes, config.seed)?;
     for (i, r) in returns.iter().enumerate() {
         println!("Episode {} - Return: {r}", i + 1);
     }

@@ -38,10 +38,7 @@ impl Linear {
 
     /// The same layer outside autograd (acting and evaluation build no graph).
     pub fn forward_detached(&self, x: &Tensor) -> Result<Tensor> {
-        let (weight, bias) = (
-            self.weight.as_tensor().detach(),
-            self.bias.as_tensor().detach(),
-        );
+        let (weight, bias) = (self.weight.as_tensor().detach(), self.bias.as_tensor().detach());
         Ok(x.apply_op3(&weight, &bias, FusedLinear)?)
     }
 
@@ -66,9 +63,8 @@ impl Linear {
 pub fn orthogonal_matrix(rows: usize, cols: usize, gain: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
     let (tall, short) = (rows.max(cols), rows.min(cols));
     // `columns[j]` is column j of a tall (tall x short) matrix.
-    let mut columns: Vec<Vec<f64>> = (0..short)
-        .map(|_| (0..tall).map(|_| StandardNormal.sample(rng)).collect())
-        .collect();
+    let mut columns: Vec<Vec<f64>> =
+        (0..short).map(|_| (0..tall).map(|_| StandardNormal.sample(rng)).collect()).collect();
     for j in 0..short {
         for k in 0..j {
             let (done, rest) = columns.split_at_mut(j);
@@ -181,8 +177,7 @@ impl Conv {
         } else {
             (weight.clone(), bias.clone())
         };
-        Ok(x.conv2d(&weight, 0, self.stride, 1, 1)?
-            .broadcast_add(&bias)?)
+        Ok(x.conv2d(&weight, 0, self.stride, 1, 1)?.broadcast_add(&bias)?)
     }
 
     fn vars(&self) -> [&Var; 2] {
@@ -263,14 +258,7 @@ impl Network {
     ) -> Result<Network> {
         Ok(match image {
             Some(shape) => Network::Cnn(NatureCnn::new(shape, outputs, output_gain, rng, device)?),
-            None => Network::Mlp(Mlp::new(
-                obs_dim,
-                hidden,
-                outputs,
-                output_gain,
-                rng,
-                device,
-            )?),
+            None => Network::Mlp(Mlp::new(obs_dim, hidden, outputs, output_gain, rng, device)?),
         })
     }
 
@@ -344,11 +332,7 @@ impl Policy {
                 log_std: Var::from_tensor(&Tensor::from_vec(log_std, action_dim, device)?)?,
             }
         };
-        Ok(Policy {
-            net,
-            head,
-            action_dim,
-        })
+        Ok(Policy { net, head, action_dim })
     }
 
     /// The network's outputs (means or logits) for acting, as a flat row-major vector.
@@ -413,9 +397,7 @@ impl Critic {
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Result<Critic> {
-        Ok(Critic {
-            net: Network::new(obs_dim, image, hidden, 1, 1.0, rng, device)?,
-        })
+        Ok(Critic { net: Network::new(obs_dim, image, hidden, 1, 1.0, rng, device)? })
     }
 
     /// Values in the graph, (batch,).
@@ -435,11 +417,7 @@ impl Critic {
 
 /// Makes an (rows, cols) f32 tensor from a flat slice.
 pub fn batch(values: &[f32], cols: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        values,
-        (values.len() / cols.max(1), cols),
-        device,
-    )?)
+    Ok(Tensor::from_slice(values, (values.len() / cols.max(1), cols), device)?)
 }
 
 #[cfg(test)]
@@ -467,10 +445,7 @@ mod tests {
                             .sum()
                     };
                     let expected = if a == b { gain * gain } else { 0.0 };
-                    assert!(
-                        (dot - expected).abs() < 1e-5,
-                        "{rows}x{cols} [{a},{b}] = {dot}"
-                    );
+                    assert!((dot - expected).abs() < 1e-5, "{rows}x{cols} [{a},{b}] = {dot}");
                 }
             }
         }
@@ -489,10 +464,7 @@ mod tests {
         let eval = policy.evaluate(&obs, &actions).unwrap();
         let log_prob = eval.log_prob.to_vec1::<f32>().unwrap()[0] as f64;
         let expected = -0.5 - 0.5f64.ln() - HALF_LOG_TWO_PI;
-        assert!(
-            (log_prob - expected).abs() < 1e-5,
-            "{log_prob} vs {expected}"
-        );
+        assert!((log_prob - expected).abs() < 1e-5, "{log_prob} vs {expected}");
         let entropy = eval.entropy.to_vec1::<f32>().unwrap()[0] as f64;
         assert!((entropy - (0.5 + HALF_LOG_TWO_PI + 0.5f64.ln())).abs() < 1e-5);
     }
@@ -509,9 +481,7 @@ mod tests {
         for a in 0..4 {
             let mut one_hot = [0.0f32; 4];
             one_hot[a] = 1.0;
-            let eval = policy
-                .evaluate(&obs, &batch(&one_hot, 4, &device).unwrap())
-                .unwrap();
+            let eval = policy.evaluate(&obs, &batch(&one_hot, 4, &device).unwrap()).unwrap();
             total += (eval.log_prob.to_vec1::<f32>().unwrap()[0] as f64).exp();
             let entropy = eval.entropy.to_vec1::<f32>().unwrap()[0] as f64;
             assert!((entropy - 4f64.ln()).abs() < 1e-3, "{entropy}");

@@ -171,11 +171,7 @@ impl Adam {
             squared_norm += with_f32_data(grad, sum_of_squares)?;
         }
         let norm = squared_norm.sqrt();
-        let grad_scale = if norm > max_norm {
-            max_norm / norm
-        } else {
-            1.0
-        };
+        let grad_scale = if norm > max_norm { max_norm / norm } else { 1.0 };
         self.steps += 1;
         let t = self.steps as i32;
         for (((param, grad), m), v) in self
@@ -216,12 +212,7 @@ mod tests {
     use candle_core::Device;
 
     fn quadratic(x: &Var) -> Tensor {
-        (x.as_tensor() - 3.0)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
+        (x.as_tensor() - 3.0).unwrap().sqr().unwrap().sum_all().unwrap()
     }
 
     /// Adam on f(x) = sum((x - 3)^2) from x = 0: the first step moves each coordinate by exactly lr
@@ -236,10 +227,7 @@ mod tests {
         let norm = adam.minimize(&quadratic(&x), 0.5).unwrap();
         assert!((norm - 12.0).abs() < 1e-6, "{norm}");
         let after_one: Vec<f32> = x.as_tensor().to_vec1().unwrap();
-        assert!(
-            after_one.iter().all(|v| (v - 0.1).abs() < 1e-6),
-            "{after_one:?}"
-        );
+        assert!(after_one.iter().all(|v| (v - 0.1).abs() < 1e-6), "{after_one:?}");
         for _ in 0..500 {
             adam.minimize(&quadratic(&x), 1e9).unwrap();
         }
@@ -256,13 +244,9 @@ mod tests {
         let mut adam = Adam::new(vec![x.clone()], 1e-9);
         adam.minimize(&quadratic(&x), 0.5).unwrap();
         // Clipped gradient: -6 * 0.5 / 12 = -0.25 per coordinate.
-        assert!(adam.first_moments[0]
-            .iter()
-            .all(|m| (m + 0.025).abs() < 1e-7));
+        assert!(adam.first_moments[0].iter().all(|m| (m + 0.025).abs() < 1e-7));
         let mut unclipped = Adam::new(vec![x.clone()], 1e-9);
         unclipped.minimize(&quadratic(&x), 100.0).unwrap();
-        assert!(unclipped.first_moments[0]
-            .iter()
-            .all(|m| (m + 0.6).abs() < 1e-6));
+        assert!(unclipped.first_moments[0].iter().all(|m| (m + 0.6).abs() < 1e-6));
     }
 }

@@ -65,10 +65,9 @@ impl CustomOp1 for Tanh {
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         match (storage, layout.contiguous_offsets()) {
-            (CpuStorage::F32(values), Some((start, end))) => Ok((
-                CpuStorage::F32(tanh_all(&values[start..end])),
-                layout.shape().clone(),
-            )),
+            (CpuStorage::F32(values), Some((start, end))) => {
+                Ok((CpuStorage::F32(tanh_all(&values[start..end])), layout.shape().clone()))
+            }
             _ => candle_core::bail!("tanh-approx: needs a contiguous f32 tensor"),
         }
     }
@@ -89,10 +88,7 @@ mod tests {
         let inputs: Vec<f32> = (-20_000..=20_000).map(|i| i as f32 * 0.001).collect();
         for &x in &inputs {
             let (approx, exact) = (tanh_approx(x), x.tanh());
-            assert!(
-                (approx - exact).abs() < 1e-6,
-                "tanh({x}): {approx} vs {exact}"
-            );
+            assert!((approx - exact).abs() < 1e-6, "tanh({x}): {approx} vs {exact}");
         }
         let x =
             Var::from_tensor(&Tensor::new(&[-2.0f32, -0.5, 0.0, 0.3, 4.0], &Device::Cpu).unwrap())

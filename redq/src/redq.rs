@@ -94,26 +94,16 @@ impl Agent {
 
     /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
     fn noise(&self, rows: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> = (0..rows * self.action_dim)
-            .map(|_| rng.sample(StandardNormal))
-            .collect();
-        Ok(Tensor::from_vec(
-            values,
-            (rows, self.action_dim),
-            &self.device,
-        )?)
+        let values: Vec<f32> =
+            (0..rows * self.action_dim).map(|_| rng.sample(StandardNormal)).collect();
+        Ok(Tensor::from_vec(values, (rows, self.action_dim), &self.device)?)
     }
 
     /// Exploration: actions in [-1, 1] sampled from the policy for each of `obs`'s rows.
     pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim, &self.device)?;
         let noise = self.noise(obs.dim(0)?, rng)?;
-        Ok(self
-            .policy
-            .sample(&obs, &noise)?
-            .action
-            .flatten_all()?
-            .to_vec1()?)
+        Ok(self.policy.sample(&obs, &noise)?.action.flatten_all()?.to_vec1()?)
     }
 
     /// Evaluation: the deterministic action tanh(mean) for each row.
@@ -123,20 +113,13 @@ impl Agent {
     }
 
     fn alpha(&self) -> Result<f64> {
-        Ok(self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .squeeze(0)?
-            .to_scalar::<f32>()? as f64)
+        Ok(self.log_alpha.as_tensor().exp()?.squeeze(0)?.to_scalar::<f32>()? as f64)
     }
 
     pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        for optimizer in [
-            &mut self.policy_optimizer,
-            &mut self.critic_optimizer,
-            &mut self.alpha_optimizer,
-        ] {
+        for optimizer in
+            [&mut self.policy_optimizer, &mut self.critic_optimizer, &mut self.alpha_optimizer]
+        {
             optimizer.learning_rate = learning_rate;
         }
     }
@@ -163,9 +146,7 @@ impl Agent {
 
             // Target: y = r + gamma (1 - terminated) (min over a random subset of target critics of
             // Q'(s', a') - alpha log pi(a'|s')); the subset is drawn afresh for every critic step.
-            let next = self
-                .policy
-                .sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
+            let next = self.policy.sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
             let next_action = next.action.detach();
             let subset: Vec<u32> = sample_indices(
                 rng,
@@ -175,10 +156,8 @@ impl Agent {
             .iter()
             .map(|j| j as u32)
             .collect();
-            let next_q = self
-                .target_critics
-                .forward_members(&next_obs, &next_action, &subset)?
-                .min(0)?;
+            let next_q =
+                self.target_critics.forward_members(&next_obs, &next_action, &subset)?.min(0)?;
             let soft_next_value = (next_q - (next.log_prob.detach() * alpha)?)?;
             let target_q =
                 (rewards + (not_terminated * soft_next_value)?.affine(self.gamma, 0.0)?)?.detach();
@@ -211,12 +190,8 @@ impl Agent {
         // Temperature loss: alpha (-log pi - target entropy), raising alpha while entropy is below target.
         let log_prob = sample.log_prob.detach();
         let entropy_gap = log_prob.neg()?.affine(1.0, -self.target_entropy)?;
-        let entropy_loss = self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .broadcast_mul(&entropy_gap)?
-            .mean_all()?;
+        let entropy_loss =
+            self.log_alpha.as_tensor().exp()?.broadcast_mul(&entropy_gap)?.mean_all()?;
         let entropy_grad_norm = self.alpha_optimizer.minimize(&entropy_loss)?;
 
         Ok(UpdateMetrics {

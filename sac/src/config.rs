@@ -8,10 +8,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(
-    name = "sac",
-    about = "Soft Actor-Critic (Haarnoja et al. 2018) with RL-X's defaults"
-)]
+#[command(name = "sac", about = "Soft Actor-Critic (Haarnoja et al. 2018) with RL-X's defaults")]
 pub struct Config {
     /// What to do: train, test a loaded model, or print the merged configuration.
     #[arg(long, value_enum, default_value_t = Mode::Train)]

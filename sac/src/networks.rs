@@ -14,7 +14,12 @@ pub struct Critic {
 }
 
 impl Critic {
-    pub fn new(obs_dim: usize, action_dim: usize, hidden: usize, rng: &mut ChaCha8Rng) -> Result<Critic> {
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        hidden: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Critic> {
         let sizes = [obs_dim + action_dim, hidden, hidden, 1];
         Ok(Critic { net: Mlp::pytorch_default(&sizes, Activation::Relu, rng)? })
     }

@@ -5,8 +5,8 @@ use crate::config::Hyperparameters;
 use crate::networks::{Critic, Policy};
 use anyhow::Result;
 use candle_core::backprop::GradStore;
-use candle_core::Tensor;
-use envs::checkpoint::numbered;
+use candle_core::{Tensor, Var};
+use envs::checkpoint::{numbered, Checkpointed};
 use envs::nn::{batch, polyak_update, Adam, Temperature, PARALLEL_MIN_UNITS};
 use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
@@ -52,10 +52,39 @@ pub fn policy_loss(log_prob: &Tensor, q_pi: &Tensor, alpha: f64) -> Result<Tenso
     Ok(((log_prob * alpha)? - q_pi)?.mean_all()?)
 }
 
+/// Checkpoint names: `policy.i`, `critic0.i`, `target0.i`, `critic1.i`, `target1.i`, `log_alpha`.
+impl Checkpointed for Agent {
+    fn variables(&self) -> Vec<(String, Var)> {
+        let mut vars = numbered("policy", self.policy.vars());
+        for (i, critic) in self.critics.iter().enumerate() {
+            vars.extend(numbered(&format!("critic{i}"), critic.vars()));
+        }
+        for (i, target) in self.target_critics.iter().enumerate() {
+            vars.extend(numbered(&format!("target{i}"), target.vars()));
+        }
+        vars.push(("log_alpha".into(), self.temperature.log_alpha.clone()));
+        vars
+    }
+
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            ("policy_optimizer", &mut self.policy_optimizer),
+            ("critic_optimizer", &mut self.critic_optimizer),
+            ("alpha_optimizer", &mut self.temperature.optimizer),
+        ]
+    }
+}
+
 impl Agent {
-    pub fn new(hp: &Hyperparameters, obs_dim: usize, action_dim: usize, rng: &mut ChaCha8Rng) -> Result<Agent> {
+    pub fn new(
+        hp: &Hyperparameters,
+        obs_dim: usize,
+        action_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy = Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let policy =
+            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
         let critics = [
             Critic::new(obs_dim, action_dim, hidden, rng)?,
             Critic::new(obs_dim, action_dim, hidden, rng)?,
@@ -75,26 +104,6 @@ impl Agent {
             action_dim,
             hidden_units: hidden,
         })
-    }
-
-    /// Every variable under its checkpoint name: `policy.i`, `critic0.i`, `target1.i`, `log_alpha`.
-    pub fn checkpoint_vars(&self) -> Vec<(String, candle_core::Var)> {
-        let mut vars = numbered("policy", self.policy.vars());
-        for (i, (critic, target)) in self.critics.iter().zip(&self.target_critics).enumerate() {
-            vars.extend(numbered(&format!("critic{i}"), critic.vars()));
-            vars.extend(numbered(&format!("target{i}"), target.vars()));
-        }
-        vars.push(("log_alpha".into(), self.temperature.log_alpha.clone()));
-        vars
-    }
-
-    /// The optimisers under their checkpoint names.
-    pub fn optimizers(&mut self) -> [(&'static str, &mut Adam); 3] {
-        [
-            ("policy_optimizer", &mut self.policy_optimizer),
-            ("critic_optimizer", &mut self.critic_optimizer),
-            ("alpha_optimizer", &mut self.temperature.optimizer),
-        ]
     }
 
     pub fn set_learning_rate(&mut self, learning_rate: f64) {
@@ -119,7 +128,9 @@ impl Agent {
         let actions = batch(&data.actions, self.action_dim)?;
         let rewards = Tensor::from_slice(&data.rewards, data.rewards.len(), obs.device())?;
         // 1 - terminated: truncated transitions still bootstrap.
-        let not_terminated = Tensor::from_slice(&data.terminations, data.terminations.len(), obs.device())?.affine(-1.0, 1.0)?;
+        let not_terminated =
+            Tensor::from_slice(&data.terminations, data.terminations.len(), obs.device())?
+                .affine(-1.0, 1.0)?;
         let alpha = self.temperature.alpha()?;
 
         let next = self.policy.sample_fresh(&next_obs, rng)?;
@@ -127,7 +138,13 @@ impl Agent {
         let next_q = self.target_critics[0]
             .q(&next_obs, &next_action, false)?
             .minimum(&self.target_critics[1].q(&next_obs, &next_action, false)?)?;
-        let target_q = soft_target(&rewards, &not_terminated, (&next_q, &next.log_prob.detach()), alpha, self.gamma)?;
+        let target_q = soft_target(
+            &rewards,
+            &not_terminated,
+            (&next_q, &next.log_prob.detach()),
+            alpha,
+            self.gamma,
+        )?;
 
         // The two critics share no weights, so for wide ones the second's gradient is computed on the
         // second core meanwhile.
@@ -150,9 +167,11 @@ impl Agent {
 
         // The critics' weights are frozen here: the gradient flows through them into the policy only.
         let sample = self.policy.sample_fresh(&obs, rng)?;
-        let q_pi = self.critics[0]
-            .q(&obs, &sample.action, true)?
-            .minimum(&self.critics[1].q(&obs, &sample.action, true)?)?;
+        let q_pi = self.critics[0].q(&obs, &sample.action, true)?.minimum(&self.critics[1].q(
+            &obs,
+            &sample.action,
+            true,
+        )?)?;
         let policy_loss = policy_loss(&sample.log_prob, &q_pi, alpha)?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
@@ -192,7 +211,8 @@ mod tests {
     fn the_soft_target_by_hand() {
         let (rewards, not_terminated) = (tensor(&[1.0, -0.5]), tensor(&[1.0, 0.0]));
         let (next_q, next_log_prob) = (tensor(&[10.0, 7.0]), tensor(&[-2.0, 3.0]));
-        let y = soft_target(&rewards, &not_terminated, (&next_q, &next_log_prob), 0.5, 0.9).unwrap();
+        let y =
+            soft_target(&rewards, &not_terminated, (&next_q, &next_log_prob), 0.5, 0.9).unwrap();
         // 1 + 0.9 (10 - 0.5 * -2) = 10.9; the terminated one: -0.5.
         let y = values(&y);
         assert!((y[0] - 10.9).abs() < 1e-5 && y[1] == -0.5, "{y:?}");

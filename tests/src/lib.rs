@@ -25,9 +25,7 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
     BUILD.call_once(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut build = Command::new(cargo);
-        build
-            .current_dir(workspace_root())
-            .args(["build", "--quiet", "--workspace", "--bins"]);
+        build.current_dir(workspace_root()).args(["build", "--quiet", "--workspace", "--bins"]);
         // The same features as the test build, so the binaries are not rebuilt without them.
         if cfg!(feature = "atari") {
             build.args(["--features", "envs/atari,ppo/atari"]);
@@ -36,26 +34,16 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
             build.arg("--release");
         }
         let status = build.status().expect("running cargo build");
-        assert!(
-            status.success(),
-            "cargo build of the workspace's binaries failed"
-        );
+        assert!(status.success(), "cargo build of the workspace's binaries failed");
     });
     let path = profile_dir.join(bin);
-    assert!(
-        path.exists(),
-        "{} was not built by package {package}",
-        path.display()
-    );
+    assert!(path.exists(), "{} was not built by package {package}", path.display());
     path
 }
 
 /// Runs `envs` with `args` and returns its output.
 pub fn run_envs(args: &[&str]) -> Output {
-    Command::new(binary("envs", "envs"))
-        .args(args)
-        .output()
-        .expect("running envs")
+    Command::new(binary("envs", "envs")).args(args).output().expect("running envs")
 }
 
 /// The `progress.csv` of the run named `run` in `runs` (default project and experiment folders), as
@@ -65,20 +53,13 @@ pub fn progress(runs: &std::path::Path) -> std::collections::BTreeMap<String, Ve
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     let mut lines = text.lines();
-    let header: Vec<String> = lines
-        .next()
-        .expect("a header row")
-        .split(',')
-        .map(String::from)
-        .collect();
+    let header: Vec<String> =
+        lines.next().expect("a header row").split(',').map(String::from).collect();
     let mut columns: std::collections::BTreeMap<String, Vec<String>> =
         header.iter().map(|h| (h.clone(), Vec::new())).collect();
     for line in lines {
         for (name, cell) in header.iter().zip(line.split(',')) {
-            columns
-                .get_mut(name)
-                .expect("a header name")
-                .push(cell.to_string());
+            columns.get_mut(name).expect("a header name").push(cell.to_string());
         }
     }
     columns
@@ -88,10 +69,8 @@ pub fn progress(runs: &std::path::Path) -> std::collections::BTreeMap<String, Ve
 /// `rollout/episode_return` hold exactly the last 10 training episodes: their mean.
 pub fn last_10_pendulum_episodes(runs: &std::path::Path) -> f64 {
     let returns = &progress(runs)["rollout/episode_return"];
-    let last: Vec<f64> = returns[returns.len() - 2..]
-        .iter()
-        .map(|r| r.parse().expect("a logged return"))
-        .collect();
+    let last: Vec<f64> =
+        returns[returns.len() - 2..].iter().map(|r| r.parse().expect("a logged return")).collect();
     (last[0] + last[1]) / 2.0
 }
 
@@ -99,10 +78,7 @@ pub fn last_10_pendulum_episodes(runs: &std::path::Path) -> f64 {
 pub fn test_mode_returns(stdout: &str) -> Vec<f64> {
     stdout
         .lines()
-        .filter_map(|l| {
-            l.strip_prefix("Episode ")
-                .and_then(|rest| rest.split("Return: ").nth(1))
-        })
+        .filter_map(|l| l.strip_prefix("Episode ").and_then(|rest| rest.split("Return: ").nth(1)))
         .map(|r| r.trim().parse().expect("a number after `Return: `"))
         .collect()
 }

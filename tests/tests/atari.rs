@@ -15,48 +15,19 @@ fn runs_dir(name: &str) -> std::path::PathBuf {
 fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
     let runs = runs_dir("breakout");
     let output = Command::new(binary("ppo", "ppo"))
-        .args([
-            "--env",
-            "ALE/Breakout-v5",
-            "--seed",
-            "1",
-            "--total-timesteps",
-            "1024",
-        ])
-        .args([
-            "--nr-envs",
-            "4",
-            "--nr-steps",
-            "256",
-            "--minibatch-size",
-            "512",
-        ])
-        .args([
-            "--nr-epochs",
-            "1",
-            "--learning-rate",
-            "2.5e-4",
-            "--entropy-coef",
-            "0.01",
-        ])
+        .args(["--env", "ALE/Breakout-v5", "--seed", "1", "--total-timesteps", "1024"])
+        .args(["--nr-envs", "4", "--nr-steps", "256", "--minibatch-size", "512"])
+        .args(["--nr-epochs", "1", "--learning-rate", "2.5e-4", "--entropy-coef", "0.01"])
         .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     // 4 copies x 256 steps of a near-random policy end several Breakout games (about 200 steps each); the
     // logged returns are game scores: whole numbers, unclipped, over all five lives.
     let table = progress(&runs);
     let logged = |column: &str| -> Vec<f64> {
-        table[column]
-            .iter()
-            .filter(|r| !r.is_empty())
-            .map(|r| r.parse().unwrap())
-            .collect()
+        table[column].iter().filter(|r| !r.is_empty()).map(|r| r.parse().unwrap()).collect()
     };
     let returns = logged("rollout/episode_return");
     assert!(!returns.is_empty(), "no game ended:\n{stdout}");
@@ -73,17 +44,10 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     let scores = test_mode_returns(&stdout);
     assert_eq!(scores.len(), 2, "{stdout}");
-    assert!(
-        scores.iter().all(|s| s.fract() == 0.0 && *s >= 0.0),
-        "{scores:?}"
-    );
+    assert!(scores.iter().all(|s| s.fract() == 0.0 && *s >= 0.0), "{scores:?}");
     std::fs::remove_dir_all(runs).unwrap();
 }
 
@@ -91,14 +55,7 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
 fn mlp_algorithms_refuse_image_observations_by_name() {
     for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "mpo", "espo"] {
         let output = Command::new(binary(algorithm, algorithm))
-            .args([
-                "--env",
-                "ALE/Pong-v5",
-                "--total-timesteps",
-                "10",
-                "--save-model",
-                "false",
-            ])
+            .args(["--env", "ALE/Pong-v5", "--total-timesteps", "10", "--save-model", "false"])
             .args(["--runs-dir", runs_dir(algorithm).to_str().unwrap()])
             .output()
             .unwrap();
@@ -111,19 +68,10 @@ fn mlp_algorithms_refuse_image_observations_by_name() {
         assert!(!stderr.contains("panicked"), "{algorithm}: {stderr}");
     }
     let output = Command::new(binary("ppo", "ppo"))
-        .args([
-            "--env",
-            "ALE/Pong-v5",
-            "--normalize-observations",
-            "--save-model",
-            "false",
-        ])
+        .args(["--env", "ALE/Pong-v5", "--normalize-observations", "--save-model", "false"])
         .args(["--runs-dir", runs_dir("ppo-normalize").to_str().unwrap()])
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && stderr.contains("--normalize-observations"),
-        "{stderr}"
-    );
+    assert!(!output.status.success() && stderr.contains("--normalize-observations"), "{stderr}");
 }

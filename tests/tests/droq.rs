@@ -11,24 +11,13 @@ fn pendulum_learns_in_4000_steps() {
     // 20 critic updates per env step let DroQ learn from 3500 steps after a 500-step warm-up what SAC needs
     // 15k steps for (tests/tests/sac.rs), as REDQ does with 10 critics (measured: last rows -142 and -233).
     let output = Command::new(binary("droq", "droq"))
-        .args([
-            "--env",
-            "Pendulum-v1",
-            "--seed",
-            "1",
-            "--total-timesteps",
-            "4000",
-        ])
+        .args(["--env", "Pendulum-v1", "--seed", "1", "--total-timesteps", "4000"])
         .args(["--learning-starts", "500", "--nr-hidden-units", "32"])
         .args(["--logging-frequency", "1000"])
         .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let mean = last_10_pendulum_episodes(&runs);
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
     let columns = progress(&runs);

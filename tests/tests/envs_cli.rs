@@ -13,9 +13,7 @@ fn stdout(args: &[&str]) -> String {
 }
 
 fn json_lines(text: &str) -> Vec<serde_json::Value> {
-    text.lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
 #[test]
@@ -28,12 +26,7 @@ fn list_shows_every_classic_env_with_its_short_name() {
         ("MountainCarContinuous-v0", "mountain-car-continuous"),
         ("Acrobot-v1", "acrobot"),
     ] {
-        assert!(
-            listing
-                .lines()
-                .any(|l| l.starts_with(id) && l.contains(short)),
-            "{id}: {listing}"
-        );
+        assert!(listing.lines().any(|l| l.starts_with(id) && l.contains(short)), "{id}: {listing}");
     }
 }
 
@@ -46,61 +39,27 @@ fn info_reports_spaces_and_time_limit() {
     assert_eq!(info["action_space"]["high"][0], 2.0);
     assert_eq!(info["observation_space"]["shape"][0], 3);
     let cartpole: serde_json::Value = serde_json::from_str(&stdout(&["info", "cartpole"])).unwrap();
-    assert_eq!(
-        cartpole["action_space"],
-        serde_json::json!({"kind": "discrete", "n": 2})
-    );
+    assert_eq!(cartpole["action_space"], serde_json::json!({"kind": "discrete", "n": 2}));
 }
 
 #[test]
 fn trace_pendulum_prints_a_start_line_and_200_step_lines() {
-    let lines = json_lines(&stdout(&[
-        "trace",
-        "pendulum",
-        "--seed",
-        "1",
-        "--random-actions",
-        "200",
-    ]));
+    let lines =
+        json_lines(&stdout(&["trace", "pendulum", "--seed", "1", "--random-actions", "200"]));
     assert_eq!(lines.len(), 201);
-    assert_eq!(
-        lines[0].as_object().unwrap().len(),
-        1,
-        "the start line holds the observation only"
-    );
+    assert_eq!(lines[0].as_object().unwrap().len(), 1, "the start line holds the observation only");
     for (t, line) in lines[1..].iter().enumerate() {
         let keys: Vec<&String> = line.as_object().unwrap().keys().collect();
-        assert_eq!(
-            keys,
-            ["observation", "reward", "terminated", "truncated", "info"],
-            "step {t}"
-        );
+        assert_eq!(keys, ["observation", "reward", "terminated", "truncated", "info"], "step {t}");
         assert_eq!(line["observation"].as_array().unwrap().len(), 3);
         assert!(line["reward"].as_f64().unwrap() <= 0.0);
     }
-    assert_eq!(
-        lines[200]["truncated"], true,
-        "Pendulum-v1 truncates at 200 steps"
-    );
+    assert_eq!(lines[200]["truncated"], true, "Pendulum-v1 truncates at 200 steps");
     assert_eq!(lines[199]["truncated"], false);
     // Same seed, same trace.
     assert_eq!(
-        stdout(&[
-            "trace",
-            "pendulum",
-            "--seed",
-            "1",
-            "--random-actions",
-            "200"
-        ]),
-        stdout(&[
-            "trace",
-            "pendulum",
-            "--seed",
-            "1",
-            "--random-actions",
-            "200"
-        ])
+        stdout(&["trace", "pendulum", "--seed", "1", "--random-actions", "200"]),
+        stdout(&["trace", "pendulum", "--seed", "1", "--random-actions", "200"])
     );
 }
 
@@ -133,14 +92,8 @@ fn trace_starts_from_a_given_state_and_replays_an_action_file() {
 #[test]
 fn trace_stops_at_the_end_of_the_episode() {
     // Random actions topple the pole long before 300 steps.
-    let lines = json_lines(&stdout(&[
-        "trace",
-        "cartpole",
-        "--seed",
-        "0",
-        "--random-actions",
-        "300",
-    ]));
+    let lines =
+        json_lines(&stdout(&["trace", "cartpole", "--seed", "0", "--random-actions", "300"]));
     assert!(lines.len() < 301);
     let last = lines.last().unwrap();
     assert!(last["terminated"] == true || last["truncated"] == true);
@@ -148,15 +101,9 @@ fn trace_stops_at_the_end_of_the_episode() {
 
 #[test]
 fn bench_reports_steps_per_second() {
-    let report: serde_json::Value = serde_json::from_str(&stdout(&[
-        "bench",
-        "cartpole",
-        "--steps",
-        "20000",
-        "--nr-envs",
-        "4",
-    ]))
-    .unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&stdout(&["bench", "cartpole", "--steps", "20000", "--nr-envs", "4"]))
+            .unwrap();
     assert_eq!(report["env"], "CartPole-v1");
     assert_eq!(report["env_steps"], 20000);
     assert!(report["steps_per_second"].as_f64().unwrap() > 0.0);
@@ -167,10 +114,7 @@ fn error_of(args: &[&str]) -> String {
     let output = run_envs(args);
     assert!(!output.status.success(), "envs {args:?} should fail");
     let stderr = String::from_utf8(output.stderr).unwrap();
-    assert!(
-        !stderr.contains("panicked"),
-        "a clear error, not a panic: {stderr}"
-    );
+    assert!(!stderr.contains("panicked"), "a clear error, not a panic: {stderr}");
     stderr
 }
 
@@ -202,18 +146,9 @@ fn bad_input_gets_a_clear_error() {
         "--random-actions",
         "3",
     ]);
-    assert!(
-        not_json.contains("--init-state is not valid JSON"),
-        "{not_json}"
-    );
-    let missing = error_of(&[
-        "trace",
-        "cartpole",
-        "--seed",
-        "1",
-        "--actions",
-        "/nonexistent/actions.jsonl",
-    ]);
+    assert!(not_json.contains("--init-state is not valid JSON"), "{not_json}");
+    let missing =
+        error_of(&["trace", "cartpole", "--seed", "1", "--actions", "/nonexistent/actions.jsonl"]);
     assert!(missing.contains("/nonexistent/actions.jsonl"), "{missing}");
     let zero_envs = error_of(&["bench", "cartpole", "--nr-envs", "0"]);
     assert!(zero_envs.contains("--nr-envs"), "{zero_envs}");
@@ -231,11 +166,7 @@ fn mujoco_info_shows_gymnasium_shapes() {
     let v4: serde_json::Value = serde_json::from_str(&stdout(&["info", "Humanoid-v4"])).unwrap();
     assert_eq!(v4["observation_space"]["shape"][0], 376);
     let listing = stdout(&["list"]);
-    assert_eq!(
-        listing.lines().filter(|l| l.ends_with("mujoco")).count(),
-        21,
-        "{listing}"
-    );
+    assert_eq!(listing.lines().filter(|l| l.ends_with("mujoco")).count(), 21, "{listing}");
 }
 
 #[test]
@@ -254,17 +185,9 @@ fn mujoco_trace_starts_from_qpos_and_qvel() {
     ]));
     assert_eq!(lines.len(), 6);
     let start: Vec<f32> = serde_json::from_value(lines[0]["observation"].clone()).unwrap();
-    assert_eq!(
-        start,
-        [1.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    );
+    assert_eq!(start, [1.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
     let info = lines[1]["info"].as_object().unwrap();
-    for key in [
-        "reward_forward",
-        "reward_ctrl",
-        "reward_survive",
-        "x_velocity",
-    ] {
+    for key in ["reward_forward", "reward_ctrl", "reward_survive", "x_velocity"] {
         assert!(info.contains_key(key), "{info:?}");
     }
 }
@@ -278,10 +201,7 @@ fn missing_mujoco_assets_name_the_setup_command() {
         .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8(output.stderr).unwrap();
-    assert!(
-        stderr.contains("scripts/setup") && stderr.contains("hopper.xml"),
-        "{stderr}"
-    );
+    assert!(stderr.contains("scripts/setup") && stderr.contains("hopper.xml"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
@@ -294,10 +214,7 @@ fn missing_dm_control_assets_name_the_setup_command() {
         .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8(output.stderr).unwrap();
-    assert!(
-        stderr.contains("scripts/setup") && stderr.contains("walker.xml"),
-        "{stderr}"
-    );
+    assert!(stderr.contains("scripts/setup") && stderr.contains("walker.xml"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
@@ -305,22 +222,11 @@ fn missing_dm_control_assets_name_the_setup_command() {
 fn dm_control_traces_start_from_qpos_qvel_and_the_task_state() {
     let state = r#"{"qpos": [0.0, 0.0], "qvel": [0.0, 0.0], "task": [0.1, 0.05]}"#;
     let output = std::process::Command::new(rlx_tests::binary("envs", "envs"))
-        .args([
-            "trace",
-            "dmc/reacher-easy",
-            "--seed",
-            "1",
-            "--random-actions",
-            "3",
-        ])
+        .args(["trace", "dmc/reacher-easy", "--seed", "1", "--random-actions", "3"])
         .args(["--init-state", state])
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let lines: Vec<serde_json::Value> = String::from_utf8(output.stdout)
         .unwrap()
         .lines()

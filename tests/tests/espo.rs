@@ -12,10 +12,7 @@ fn runs_dir(name: &str) -> PathBuf {
 }
 
 fn espo(args: &[&str]) -> Output {
-    let output = Command::new(binary("espo", "espo"))
-        .args(args)
-        .output()
-        .expect("running espo");
+    let output = Command::new(binary("espo", "espo")).args(args).output().expect("running espo");
     assert!(
         output.status.success(),
         "espo {args:?} failed:\n{}\n{}",
@@ -56,10 +53,7 @@ fn cartpole_learns(seed: &str, extra: &[&str]) -> PathBuf {
     .concat();
     let stdout = String::from_utf8(espo(&args).stdout).unwrap();
     let mean = last_10_episode_mean(&stdout);
-    assert!(
-        mean >= 475.0,
-        "seed {seed}: mean of the last 10 episodes {mean} < 475"
-    );
+    assert!(mean >= 475.0, "seed {seed}: mean of the last 10 episodes {mean} < 475");
     runs
 }
 
@@ -68,23 +62,12 @@ fn cartpole_learns_seed_1() {
     let runs = cartpole_learns("1", &[]);
     // Every iteration stops early or at max_epochs, and logs why.
     let columns = progress(&runs);
-    let epochs: Vec<f64> = columns["optim/nr_epochs"]
-        .iter()
-        .map(|v| v.parse().unwrap())
-        .collect();
-    let deltas: Vec<f64> = columns["policy_ratio/ratio_delta"]
-        .iter()
-        .map(|v| v.parse().unwrap())
-        .collect();
-    assert!(
-        epochs.iter().all(|&e| (1.0..=300.0).contains(&e)),
-        "{epochs:?}"
-    );
+    let epochs: Vec<f64> = columns["optim/nr_epochs"].iter().map(|v| v.parse().unwrap()).collect();
+    let deltas: Vec<f64> =
+        columns["policy_ratio/ratio_delta"].iter().map(|v| v.parse().unwrap()).collect();
+    assert!(epochs.iter().all(|&e| (1.0..=300.0).contains(&e)), "{epochs:?}");
     for (e, d) in epochs.iter().zip(&deltas) {
-        assert!(
-            *e == 300.0 || *d > 0.25,
-            "stopped after {e} steps at delta {d}"
-        );
+        assert!(*e == 300.0 || *d > 0.25, "stopped after {e} steps at delta {d}");
     }
     std::fs::remove_dir_all(&runs).unwrap();
 }
@@ -102,10 +85,8 @@ fn cartpole_learns_seed_3() {
 #[test]
 fn learning_rate_annealing_works_and_still_learns() {
     let runs = cartpole_learns("1", &["--anneal-learning-rate"]);
-    let rates: Vec<f64> = progress(&runs)["lr/learning_rate"]
-        .iter()
-        .map(|v| v.parse().unwrap())
-        .collect();
+    let rates: Vec<f64> =
+        progress(&runs)["lr/learning_rate"].iter().map(|v| v.parse().unwrap()).collect();
     assert!(rates.windows(2).all(|w| w[1] < w[0]), "{rates:?}");
     assert!(*rates.last().unwrap() < 0.05 * 3e-4, "{rates:?}");
     std::fs::remove_dir_all(&runs).unwrap();
@@ -116,14 +97,7 @@ fn trains_resumes_and_tests() {
     let runs = runs_dir("resume");
     let run_dir = runs.join("placeholder/placeholder/run");
     let runs_arg = runs.to_str().unwrap();
-    let common = [
-        "--env",
-        "cartpole",
-        "--nr-steps",
-        "512",
-        "--nr-hidden-units",
-        "16",
-    ];
+    let common = ["--env", "cartpole", "--nr-steps", "512", "--nr-hidden-units", "16"];
     espo(
         &[
             &common[..],
@@ -133,17 +107,10 @@ fn trains_resumes_and_tests() {
         .concat(),
     );
     // A longer budget given on the command line wins over the saved one; the counters carry on.
-    let output = espo(&[
-        "--resume",
-        run_dir.to_str().unwrap(),
-        "--total-timesteps",
-        "2048",
-    ]);
+    let output = espo(&["--resume", run_dir.to_str().unwrap(), "--total-timesteps", "2048"]);
     assert!(String::from_utf8_lossy(&output.stdout).contains("resumed from"));
-    let steps: Vec<u64> = progress(&runs)["global_step"]
-        .iter()
-        .map(|s| s.parse().unwrap())
-        .collect();
+    let steps: Vec<u64> =
+        progress(&runs)["global_step"].iter().map(|s| s.parse().unwrap()).collect();
     assert_eq!(steps, [512, 1024, 1536, 2048]);
 
     let latest = run_dir.join("models/latest");
@@ -158,9 +125,6 @@ fn trains_resumes_and_tests() {
     ]);
     let returns = test_mode_returns(&String::from_utf8_lossy(&output.stdout));
     assert_eq!(returns.len(), 3);
-    assert!(
-        returns.iter().all(|r| (1.0..=500.0).contains(r)),
-        "{returns:?}"
-    );
+    assert!(returns.iter().all(|r| (1.0..=500.0).contains(r)), "{returns:?}");
     std::fs::remove_dir_all(&runs).unwrap();
 }

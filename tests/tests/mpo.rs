@@ -11,10 +11,7 @@ fn runs_dir(name: &str) -> PathBuf {
 }
 
 fn mpo(args: &[&str]) -> Output {
-    let output = Command::new(binary("mpo", "mpo"))
-        .args(args)
-        .output()
-        .expect("running mpo");
+    let output = Command::new(binary("mpo", "mpo")).args(args).output().expect("running mpo");
     assert!(
         output.status.success(),
         "mpo {args:?} failed:\n{}\n{}",
@@ -57,10 +54,7 @@ fn pendulum_learns(seed: &str) {
         "run",
     ]);
     let mean = last_10_pendulum_episodes(&runs);
-    assert!(
-        mean >= -250.0,
-        "seed {seed}: mean of the last 10 episodes {mean} < -250"
-    );
+    assert!(mean >= -250.0, "seed {seed}: mean of the last 10 episodes {mean} < -250");
     let columns = progress(&runs);
     // One update every 4 steps after the warm-up.
     assert_eq!(columns["steps/nr_updates"].last().unwrap(), "4750");
@@ -104,12 +98,7 @@ fn trains_resumes_and_tests() {
     ]
     .concat());
     // A longer budget given on the command line wins over the saved one; the counters carry on.
-    let output = mpo(&[
-        "--resume",
-        run_dir.to_str().unwrap(),
-        "--total-timesteps",
-        "1400",
-    ]);
+    let output = mpo(&["--resume", run_dir.to_str().unwrap(), "--total-timesteps", "1400"]);
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("resumed from"), "{stdout}");
     let columns = progress(&runs);

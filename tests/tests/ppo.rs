@@ -12,10 +12,7 @@ fn runs_dir(name: &str) -> PathBuf {
 }
 
 fn ppo(args: &[&str]) -> Output {
-    Command::new(binary("ppo", "ppo"))
-        .args(args)
-        .output()
-        .expect("running ppo")
+    Command::new(binary("ppo", "ppo")).args(args).output().expect("running ppo")
 }
 
 /// Trains into `runs` and returns stdout.
@@ -138,9 +135,7 @@ fn inverted_pendulum_learns_seed_1_and_the_saved_model_tests() {
     let runs = learns("InvertedPendulum-v5", "1", 900.0, &["--save-model"]);
     let best = runs.join("placeholder/placeholder/run/models/best");
     assert!(best.join("weights.safetensors").is_file() && best.join("config.json").is_file());
-    assert!(runs
-        .join("placeholder/placeholder/run/models/latest/optimizer.safetensors")
-        .is_file());
+    assert!(runs.join("placeholder/placeholder/run/models/latest/optimizer.safetensors").is_file());
     let output = ppo(&[
         "--mode",
         "test",
@@ -151,11 +146,7 @@ fn inverted_pendulum_learns_seed_1_and_the_saved_model_tests() {
         "--nr-test-episodes",
         "3",
     ]);
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let stdout = String::from_utf8(output.stdout).unwrap();
     let episode_returns = test_mode_returns(&stdout);
     assert_eq!(episode_returns.len(), 3, "{stdout}");
@@ -166,14 +157,8 @@ fn inverted_pendulum_learns_seed_1_and_the_saved_model_tests() {
     assert!(stdout.contains("Mean return over 3 episodes"), "{stdout}");
 
     // A continuous model does not load into a discrete env.
-    let output = ppo(&[
-        "--mode",
-        "test",
-        "--env",
-        "cartpole",
-        "--load-model",
-        best.to_str().unwrap(),
-    ]);
+    let output =
+        ppo(&["--mode", "test", "--env", "cartpole", "--load-model", best.to_str().unwrap()]);
     let stderr = String::from_utf8(output.stderr).unwrap();
     assert!(
         !output.status.success()
@@ -241,20 +226,10 @@ fn bad_input_is_refused_clearly() {
         let output = ppo(args);
         assert!(!output.status.success(), "ppo {args:?} should fail");
         let stderr = String::from_utf8(output.stderr).unwrap();
-        assert!(
-            !stderr.contains("panicked"),
-            "a clear error, not a panic: {stderr}"
-        );
+        assert!(!stderr.contains("panicked"), "a clear error, not a panic: {stderr}");
         stderr
     };
-    let minibatch = error_of(&[
-        "--env",
-        "cartpole",
-        "--nr-steps",
-        "100",
-        "--minibatch-size",
-        "64",
-    ]);
+    let minibatch = error_of(&["--env", "cartpole", "--nr-steps", "100", "--minibatch-size", "64"]);
     assert!(
         minibatch.contains("--minibatch-size (64) must divide") && minibatch.contains("100"),
         "{minibatch}"
@@ -304,28 +279,15 @@ fn a_killed_run_resumes_from_its_latest_checkpoint() {
     let checkpoint_step = wait_for_checkpoint(&run_dir, 3000);
     child.kill().unwrap();
     child.wait().unwrap();
-    assert!(
-        checkpoint_step < 40000,
-        "the run must be killed before it ends"
-    );
+    assert!(checkpoint_step < 40000, "the run must be killed before it ends");
 
     let output = ppo(&["--resume", run_dir.to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     assert!(stdout.contains("resumed from"), "{stdout}");
     let columns = progress(&runs);
-    let steps: Vec<u64> = columns["global_step"]
-        .iter()
-        .map(|s| s.parse().unwrap())
-        .collect();
-    assert!(
-        steps.windows(2).all(|w| w[0] < w[1]),
-        "one row per iteration, in order: {steps:?}"
-    );
+    let steps: Vec<u64> = columns["global_step"].iter().map(|s| s.parse().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "one row per iteration, in order: {steps:?}");
     assert_eq!(*steps.last().unwrap(), 40000);
     // 40 iterations of 4 minibatches x 10 epochs, whether or not the run was interrupted.
     assert_eq!(columns["steps/nr_updates"].last().unwrap(), "1600");
@@ -334,10 +296,7 @@ fn a_killed_run_resumes_from_its_latest_checkpoint() {
     )
     .unwrap();
     assert!(
-        saved["observation_normalizer"]["stats"]["count"]
-            .as_f64()
-            .unwrap()
-            > 39000.0,
+        saved["observation_normalizer"]["stats"]["count"].as_f64().unwrap() > 39000.0,
         "the observation statistics carried over the kill"
     );
     std::fs::remove_dir_all(&runs).unwrap();

@@ -14,10 +14,7 @@ fn runs_dir(name: &str) -> PathBuf {
 }
 
 fn sac(args: &[&str]) -> Output {
-    Command::new(binary("sac", "sac"))
-        .args(args)
-        .output()
-        .expect("running sac")
+    Command::new(binary("sac", "sac")).args(args).output().expect("running sac")
 }
 
 fn train(runs: &Path, args: &[&str]) {
@@ -52,10 +49,7 @@ fn pendulum_learns(seed: &str) {
         ],
     );
     let mean = last_10_pendulum_episodes(&runs);
-    assert!(
-        mean >= -250.0,
-        "seed {seed}: mean of the last 10 episodes {mean} < -250"
-    );
+    assert!(mean >= -250.0, "seed {seed}: mean of the last 10 episodes {mean} < -250");
     std::fs::remove_dir_all(&runs).unwrap();
 }
 
@@ -103,9 +97,7 @@ fn inverted_pendulum_learns_to_balance_and_the_saved_model_tests() {
 
     let best = runs.join("placeholder/placeholder/run/models/best");
     assert!(best.join("weights.safetensors").is_file() && best.join("config.json").is_file());
-    assert!(runs
-        .join("placeholder/placeholder/run/models/latest/weights.safetensors")
-        .is_file());
+    assert!(runs.join("placeholder/placeholder/run/models/latest/weights.safetensors").is_file());
     let output = sac(&[
         "--mode",
         "test",
@@ -116,11 +108,7 @@ fn inverted_pendulum_learns_to_balance_and_the_saved_model_tests() {
         "--nr-test-episodes",
         "3",
     ]);
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let stdout = String::from_utf8(output.stdout).unwrap();
     let episode_returns = test_mode_returns(&stdout);
     assert_eq!(episode_returns.len(), 3, "{stdout}");
@@ -131,14 +119,8 @@ fn inverted_pendulum_learns_to_balance_and_the_saved_model_tests() {
     assert!(stdout.contains("Mean return over 3 episodes"), "{stdout}");
 
     // Loading a model into an env of other shapes is refused with both shapes named.
-    let output = sac(&[
-        "--mode",
-        "test",
-        "--env",
-        "hopper",
-        "--load-model",
-        best.to_str().unwrap(),
-    ]);
+    let output =
+        sac(&["--mode", "test", "--env", "hopper", "--load-model", best.to_str().unwrap()]);
     let stderr = String::from_utf8(output.stderr).unwrap();
     assert!(
         !output.status.success()
@@ -176,10 +158,7 @@ fn the_same_seed_gives_the_same_progress_csv() {
             assert_eq!(values, &b[column], "column {column}");
         }
     }
-    assert!(
-        a["loss/q_loss"].iter().filter(|v| !v.is_empty()).count() >= 2,
-        "updates were logged"
-    );
+    assert!(a["loss/q_loss"].iter().filter(|v| !v.is_empty()).count() >= 2, "updates were logged");
     for dir in [first, second] {
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -191,10 +170,7 @@ fn bad_input_is_refused_clearly() {
         let output = sac(args);
         assert!(!output.status.success(), "sac {args:?} should fail");
         let stderr = String::from_utf8(output.stderr).unwrap();
-        assert!(
-            !stderr.contains("panicked"),
-            "a clear error, not a panic: {stderr}"
-        );
+        assert!(!stderr.contains("panicked"), "a clear error, not a panic: {stderr}");
         stderr
     };
     let discrete = error_of(&["--env", "CartPole-v1", "--total-timesteps", "10"]);
@@ -204,10 +180,7 @@ fn bad_input_is_refused_clearly() {
         "{discrete}"
     );
     let bad_flag = error_of(&["--env", "pendulum", "--target-entropy", "lots"]);
-    assert!(
-        bad_flag.contains("expected `auto` or a number"),
-        "{bad_flag}"
-    );
+    assert!(bad_flag.contains("expected `auto` or a number"), "{bad_flag}");
     let no_model = error_of(&["--env", "pendulum", "--mode", "test"]);
     assert!(no_model.contains("--load-model"), "{no_model}");
 }
@@ -247,47 +220,22 @@ fn a_killed_run_resumes_from_its_latest_checkpoint() {
     let checkpoint_step = wait_for_checkpoint(&run_dir, 2000);
     child.kill().unwrap();
     child.wait().unwrap();
-    assert!(
-        checkpoint_step < 6000,
-        "the run must be killed before it ends"
-    );
+    assert!(checkpoint_step < 6000, "the run must be killed before it ends");
 
     let output = sac(&["--resume", run_dir.to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    assert!(
-        stdout.contains("resumed from") && stdout.contains("restored with"),
-        "{stdout}"
-    );
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(stdout.contains("resumed from") && stdout.contains("restored with"), "{stdout}");
     let columns = progress(&runs);
-    let steps: Vec<u64> = columns["global_step"]
-        .iter()
-        .map(|s| s.parse().unwrap())
-        .collect();
-    assert!(
-        steps.windows(2).all(|w| w[0] < w[1]),
-        "one row per step, in order: {steps:?}"
-    );
+    let steps: Vec<u64> = columns["global_step"].iter().map(|s| s.parse().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "one row per step, in order: {steps:?}");
     assert_eq!(*steps.last().unwrap(), 6000);
-    let updates: Vec<u64> = columns["steps/nr_updates"]
-        .iter()
-        .map(|s| s.parse().unwrap())
-        .collect();
-    assert_eq!(
-        *updates.last().unwrap(),
-        5000,
-        "update counter carried over: {updates:?}"
-    );
+    let updates: Vec<u64> =
+        columns["steps/nr_updates"].iter().map(|s| s.parse().unwrap()).collect();
+    assert_eq!(*updates.last().unwrap(), 5000, "update counter carried over: {updates:?}");
 
     let missing = sac(&["--resume", "/nonexistent/run"]);
     let stderr = String::from_utf8(missing.stderr).unwrap();
-    assert!(
-        !missing.status.success() && stderr.contains("not a run folder"),
-        "{stderr}"
-    );
+    assert!(!missing.status.success() && stderr.contains("not a run folder"), "{stderr}");
     std::fs::remove_dir_all(&runs).unwrap();
 }

@@ -8,10 +8,7 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn run(crate_name: &str, args: &[&str]) -> Output {
-    let output = Command::new(binary(crate_name, crate_name))
-        .args(args)
-        .output()
-        .unwrap();
+    let output = Command::new(binary(crate_name, crate_name)).args(args).output().unwrap();
     assert!(
         output.status.success(),
         "{crate_name} {args:?}\n{}\n{}",
@@ -32,14 +29,8 @@ fn trains_resumes_and_tests_on_hopper(crate_name: &str, update_counter: &str) {
     let _ = std::fs::remove_dir_all(&runs);
     let run_dir = runs.join("placeholder/placeholder/run");
     let runs_arg = runs.to_str().unwrap();
-    let small = [
-        "--nr-hidden-units",
-        "16",
-        "--learning-starts",
-        "1000",
-        "--logging-frequency",
-        "100",
-    ];
+    let small =
+        ["--nr-hidden-units", "16", "--learning-starts", "1000", "--logging-frequency", "100"];
     run(
         crate_name,
         &[
@@ -53,15 +44,8 @@ fn trains_resumes_and_tests_on_hopper(crate_name: &str, update_counter: &str) {
     assert_eq!(last(&progress(&runs), update_counter), 100);
 
     // A longer budget given on the command line wins over the saved one; the counters carry on.
-    let output = run(
-        crate_name,
-        &[
-            "--resume",
-            run_dir.to_str().unwrap(),
-            "--total-timesteps",
-            "1200",
-        ],
-    );
+    let output =
+        run(crate_name, &["--resume", run_dir.to_str().unwrap(), "--total-timesteps", "1200"]);
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
         stdout.contains("resumed from") && stdout.contains("restored with 1100 transitions"),
@@ -75,14 +59,7 @@ fn trains_resumes_and_tests_on_hopper(crate_name: &str, update_counter: &str) {
     let latest = run_dir.join("models/latest");
     let output = run(
         crate_name,
-        &[
-            "--mode",
-            "test",
-            "--load-model",
-            latest.to_str().unwrap(),
-            "--nr-test-episodes",
-            "2",
-        ],
+        &["--mode", "test", "--load-model", latest.to_str().unwrap(), "--nr-test-episodes", "2"],
     );
     let returns = test_mode_returns(&String::from_utf8_lossy(&output.stdout));
     assert_eq!(returns.len(), 2, "two test episodes");
@@ -129,15 +106,7 @@ fn negative_flag_values_are_accepted() {
             ],
         );
         let config: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-        assert_eq!(
-            config["target_entropy"],
-            serde_json::json!({"Value": -1.0}),
-            "{crate_name}"
-        );
-        assert_eq!(
-            config["log_std_min"],
-            serde_json::json!(-5.0),
-            "{crate_name}"
-        );
+        assert_eq!(config["target_entropy"], serde_json::json!({"Value": -1.0}), "{crate_name}");
+        assert_eq!(config["log_std_min"], serde_json::json!(-5.0), "{crate_name}");
     }
 }

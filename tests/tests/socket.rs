@@ -6,11 +6,7 @@ use std::process::{Command, Stdio};
 
 /// A port nobody listens on right now.
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 #[test]
@@ -37,15 +33,8 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    assert!(
-        stdout.contains(&format!("waiting for client on port {port}")),
-        "{stdout}"
-    );
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(stdout.contains(&format!("waiting for client on port {port}")), "{stdout}");
     // sac's exit closes the connection, and the client exits on its own.
     assert!(client.wait().unwrap().success());
 
@@ -103,14 +92,7 @@ fn a_malformed_reply_stops_training_with_the_port_named_and_the_model_saved() {
     let port = free_port();
     let client = faulty_client(port, 1500);
     let output = Command::new(binary("sac", "sac"))
-        .args([
-            "--env",
-            "socket",
-            "--ip",
-            "127.0.0.1",
-            "--port",
-            &port.to_string(),
-        ])
+        .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
         .args(["--total-timesteps", "5000", "--learning-starts", "1000"])
         .args(["--nr-hidden-units", "16", "--save-model"])
         .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
@@ -118,10 +100,7 @@ fn a_malformed_reply_stops_training_with_the_port_named_and_the_model_saved() {
         .unwrap();
     client.join().unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && !stderr.contains("panicked"),
-        "{stderr}"
-    );
+    assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
     assert!(
         stderr.contains(&format!("socket env on port {port}: malformed"))
             && stderr.contains("--resume"),

@@ -29,10 +29,7 @@ impl Linear {
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let weight = Tensor::from_vec(uniform(inputs * outputs), (inputs, outputs), device)?;
         let bias = Tensor::from_vec(uniform(outputs), outputs, device)?;
-        Ok(Linear {
-            weight: Var::from_tensor(&weight)?,
-            bias: Var::from_tensor(&bias)?,
-        })
+        Ok(Linear { weight: Var::from_tensor(&weight)?, bias: Var::from_tensor(&bias)? })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -41,10 +38,7 @@ impl Linear {
 
     /// The same layer with its weights cut from the autograd graph: gradients flow to `x` only.
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        let (weight, bias) = (
-            self.weight.as_tensor().detach(),
-            self.bias.as_tensor().detach(),
-        );
+        let (weight, bias) = (self.weight.as_tensor().detach(), self.bias.as_tensor().detach());
         Ok(x.apply_op3(&weight, &bias, FusedLinear)?)
     }
 
@@ -70,11 +64,7 @@ impl Mlp {
     fn run(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = if frozen {
-                layer.forward_frozen(&h)?
-            } else {
-                layer.forward(&h)?
-            };
+            h = if frozen { layer.forward_frozen(&h)? } else { layer.forward(&h)? };
             if i + 1 < self.layers.len() {
                 h = h.relu()?;
             }
@@ -131,10 +121,7 @@ impl Policy {
     fn gaussian(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = self.trunk.forward(obs)?.relu()?;
         let mean = self.mean.forward(&h)?;
-        let log_std = self
-            .log_std
-            .forward(&h)?
-            .clamp(self.log_std_min, self.log_std_max)?;
+        let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))
     }
 
@@ -209,9 +196,7 @@ impl CriticEnsemble {
     }
 
     pub fn members(&self) -> usize {
-        self.params
-            .dim(0)
-            .expect("a (members, per-member) variable")
+        self.params.dim(0).expect("a (members, per-member) variable")
     }
 
     fn run(&self, params: &Tensor, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
@@ -246,9 +231,5 @@ impl CriticEnsemble {
 
 /// Makes an (rows, cols) f32 tensor from a flat slice.
 pub fn batch(values: &[f32], cols: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        values,
-        (values.len() / cols, cols),
-        device,
-    )?)
+    Ok(Tensor::from_slice(values, (values.len() / cols, cols), device)?)
 }

@@ -78,8 +78,7 @@ impl InplaceOp2 for AdamStep<'_> {
         let mut m = self.first_moment.borrow_mut();
         let mut v = self.second_moment.borrow_mut();
         let squared_norm = adam_kernel(self, param, grad, &mut m, &mut v);
-        self.squared_norm
-            .set(self.squared_norm.get() + f64::from(squared_norm));
+        self.squared_norm.set(self.squared_norm.get() + f64::from(squared_norm));
         Ok(())
     }
 }
@@ -163,11 +162,8 @@ impl Adam {
         self.steps += 1;
         let t = self.steps as i32;
         let mut squared_norm = 0.0;
-        for ((param, m), v) in self
-            .params
-            .iter()
-            .zip(&mut self.first_moments)
-            .zip(&mut self.second_moments)
+        for ((param, m), v) in
+            self.params.iter().zip(&mut self.first_moments).zip(&mut self.second_moments)
         {
             let Some(grad) = stores.iter().find_map(|grads| grads.get(param)) else {
                 bail!(
@@ -238,20 +234,10 @@ mod tests {
         let x = Var::from_tensor(&Tensor::zeros(4, candle_core::DType::F32, &Device::Cpu).unwrap())
             .unwrap();
         let mut adam = Adam::new(vec![x.clone()], 0.1);
-        let loss = |x: &Var| {
-            (x.as_tensor() - 3.0)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-        };
+        let loss = |x: &Var| (x.as_tensor() - 3.0).unwrap().sqr().unwrap().sum_all().unwrap();
         adam.minimize(&loss(&x)).unwrap();
         let after_one: Vec<f32> = x.as_tensor().to_vec1().unwrap();
-        assert!(
-            after_one.iter().all(|v| (v - 0.1).abs() < 1e-6),
-            "{after_one:?}"
-        );
+        assert!(after_one.iter().all(|v| (v - 0.1).abs() < 1e-6), "{after_one:?}");
         for _ in 0..500 {
             adam.minimize(&loss(&x)).unwrap();
         }

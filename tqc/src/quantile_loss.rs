@@ -30,11 +30,7 @@ impl QuantileHuberLoss {
         let kappa = self.kappa;
         let normaliser = 1.0 / (batch * atoms * targets) as f32;
         let mut total = 0.0f64;
-        let mut grad = if grad_scale.is_some() {
-            vec![0.0f32; batch * atoms]
-        } else {
-            Vec::new()
-        };
+        let mut grad = if grad_scale.is_some() { vec![0.0f32; batch * atoms] } else { Vec::new() };
         for b in 0..batch {
             let row_target = &target[b * targets..(b + 1) * targets];
             for i in 0..atoms {
@@ -80,12 +76,8 @@ impl CustomOp2 for QuantileHuberLoss {
         if batch != target_batch {
             candle_core::bail!("quantile-huber-loss: {batch} predictions, {target_batch} targets");
         }
-        let (loss, _) = self.evaluate(
-            data(pred, pl)?,
-            data(target, tl)?,
-            (batch, atoms, targets),
-            None,
-        );
+        let (loss, _) =
+            self.evaluate(data(pred, pl)?, data(target, tl)?, (batch, atoms, targets), None);
         Ok((CpuStorage::F32(vec![loss]), Shape::from(())))
     }
 
@@ -105,12 +97,8 @@ impl CustomOp2 for QuantileHuberLoss {
         let (candle_core::Storage::Cpu(ps), candle_core::Storage::Cpu(ts)) = (&*ps, &*ts) else {
             candle_core::bail!("quantile-huber-loss runs on the CPU only");
         };
-        let (_, grad) = self.evaluate(
-            data(ps, pl)?,
-            data(ts, tl)?,
-            (batch, atoms, targets),
-            Some(scale),
-        );
+        let (_, grad) =
+            self.evaluate(data(ps, pl)?, data(ts, tl)?, (batch, atoms, targets), Some(scale));
         let grad = Tensor::from_vec(grad, (batch, atoms), pred.device())?;
         Ok((Some(grad), None))
     }
@@ -126,21 +114,16 @@ mod tests {
     fn matches_the_loss_written_with_candle_ops() {
         let device = Device::Cpu;
         let (batch, atoms, targets, kappa) = (3, 4, 5, 1.0f32);
-        let pred_values: Vec<f32> = (0..batch * atoms)
-            .map(|i| ((i * 7) % 11) as f32 * 0.4 - 2.0)
-            .collect();
-        let target_values: Vec<f32> = (0..batch * targets)
-            .map(|i| ((i * 5) % 13) as f32 * 0.3 - 1.5)
-            .collect();
+        let pred_values: Vec<f32> =
+            (0..batch * atoms).map(|i| ((i * 7) % 11) as f32 * 0.4 - 2.0).collect();
+        let target_values: Vec<f32> =
+            (0..batch * targets).map(|i| ((i * 5) % 13) as f32 * 0.3 - 1.5).collect();
         let pred =
             Var::from_tensor(&Tensor::from_vec(pred_values, (batch, atoms), &device).unwrap())
                 .unwrap();
         let target = Tensor::from_vec(target_values, (batch, targets), &device).unwrap();
 
-        let fused = pred
-            .as_tensor()
-            .apply_op2(&target, QuantileHuberLoss { kappa })
-            .unwrap();
+        let fused = pred.as_tensor().apply_op2(&target, QuantileHuberLoss { kappa }).unwrap();
         let u = target
             .unsqueeze(1)
             .unwrap()
@@ -149,27 +132,14 @@ mod tests {
         let abs = u.abs().unwrap();
         let quadratic = (u.sqr().unwrap() * 0.5).unwrap();
         let linear = ((&abs - 0.5 * kappa as f64).unwrap() * kappa as f64).unwrap();
-        let huber = abs
-            .le(kappa as f64)
-            .unwrap()
-            .where_cond(&quadratic, &linear)
-            .unwrap();
-        let taus: Vec<f32> = (0..atoms)
-            .map(|i| (i as f32 + 0.5) / atoms as f32)
-            .collect();
+        let huber = abs.le(kappa as f64).unwrap().where_cond(&quadratic, &linear).unwrap();
+        let taus: Vec<f32> = (0..atoms).map(|i| (i as f32 + 0.5) / atoms as f32).collect();
         let tau = Tensor::from_vec(taus, (1, atoms, 1), &device).unwrap();
-        let below = u
-            .lt(0.0)
-            .unwrap()
-            .to_dtype(candle_core::DType::F32)
-            .unwrap();
+        let below = u.lt(0.0).unwrap().to_dtype(candle_core::DType::F32).unwrap();
         let weight = tau.broadcast_sub(&below).unwrap().abs().unwrap();
         let reference = ((weight * huber).unwrap().mean_all().unwrap() / kappa as f64).unwrap();
 
-        let (a, b) = (
-            fused.to_scalar::<f32>().unwrap(),
-            reference.to_scalar::<f32>().unwrap(),
-        );
+        let (a, b) = (fused.to_scalar::<f32>().unwrap(), reference.to_scalar::<f32>().unwrap());
         assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         let fused_grad = fused
             .backward()

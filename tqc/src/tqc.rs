@@ -97,26 +97,16 @@ impl Agent {
 
     /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
     fn noise(&self, rows: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> = (0..rows * self.action_dim)
-            .map(|_| rng.sample(StandardNormal))
-            .collect();
-        Ok(Tensor::from_vec(
-            values,
-            (rows, self.action_dim),
-            &self.device,
-        )?)
+        let values: Vec<f32> =
+            (0..rows * self.action_dim).map(|_| rng.sample(StandardNormal)).collect();
+        Ok(Tensor::from_vec(values, (rows, self.action_dim), &self.device)?)
     }
 
     /// Exploration: actions in [-1, 1] sampled from the policy for each of `obs`'s rows.
     pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim, &self.device)?;
         let noise = self.noise(obs.dim(0)?, rng)?;
-        Ok(self
-            .policy
-            .sample(&obs, &noise)?
-            .action
-            .flatten_all()?
-            .to_vec1()?)
+        Ok(self.policy.sample(&obs, &noise)?.action.flatten_all()?.to_vec1()?)
     }
 
     /// Evaluation: the deterministic action tanh(mean) for each row.
@@ -126,20 +116,13 @@ impl Agent {
     }
 
     fn alpha(&self) -> Result<f64> {
-        Ok(self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .squeeze(0)?
-            .to_scalar::<f32>()? as f64)
+        Ok(self.log_alpha.as_tensor().exp()?.squeeze(0)?.to_scalar::<f32>()? as f64)
     }
 
     pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        for optimizer in [
-            &mut self.policy_optimizer,
-            &mut self.critic_optimizer,
-            &mut self.alpha_optimizer,
-        ] {
+        for optimizer in
+            [&mut self.policy_optimizer, &mut self.critic_optimizer, &mut self.alpha_optimizer]
+        {
             optimizer.learning_rate = learning_rate;
         }
     }
@@ -163,9 +146,7 @@ impl Agent {
 
         // Target distribution: all target critics' atoms at (s', a'), pooled and sorted, the top ones dropped
         // (the truncation that counters overestimation), then y = r + gamma (1 - terminated) (z - alpha log pi).
-        let next = self
-            .policy
-            .sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
+        let next = self.policy.sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
         let next_action = next.action.detach();
         let pooled = self
             .target_critics
@@ -174,11 +155,8 @@ impl Agent {
             .flatten_from(1)?
             .contiguous()?
             .detach();
-        let kept = pooled
-            .sort_last_dim(true)?
-            .0
-            .narrow(D::Minus1, 0, self.kept_atoms)?
-            .contiguous()?;
+        let kept =
+            pooled.sort_last_dim(true)?.0.narrow(D::Minus1, 0, self.kept_atoms)?.contiguous()?;
         let soft_next = kept.broadcast_sub(&(next.log_prob.detach() * alpha)?.unsqueeze(1)?)?;
         let target_atoms = (soft_next
             .broadcast_mul(&not_terminated.unsqueeze(1)?)?
@@ -193,9 +171,7 @@ impl Agent {
         let all_atoms = self.critics.forward(&obs, &actions)?; // (nets, batch, atoms)
         let mut critic_loss: Option<Tensor> = None;
         for e in 0..nets {
-            let loss = all_atoms
-                .get(e)?
-                .apply_op2(&target_atoms, QuantileHuberLoss { kappa })?;
+            let loss = all_atoms.get(e)?.apply_op2(&target_atoms, QuantileHuberLoss { kappa })?;
             critic_loss = Some(match critic_loss {
                 None => loss,
                 Some(sum) => (sum + loss)?,
@@ -209,23 +185,15 @@ impl Agent {
         // Policy loss: E[alpha log pi(a|s) - Q(s, a)] with Q the mean of all critics' atoms (no truncation
         // here), a reparameterised so the gradient flows through the critics (their weights frozen).
         let sample = self.policy.sample(&obs, &self.noise(obs.dim(0)?, rng)?)?;
-        let q_pi = self
-            .critics
-            .forward_frozen(&obs, &sample.action)?
-            .mean(2)?
-            .mean(0)?;
+        let q_pi = self.critics.forward_frozen(&obs, &sample.action)?.mean(2)?.mean(0)?;
         let policy_loss = ((&sample.log_prob * alpha)? - &q_pi)?.mean_all()?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
         // Temperature loss: alpha (-log pi - target entropy), raising alpha while entropy is below target.
         let log_prob = sample.log_prob.detach();
         let entropy_gap = log_prob.neg()?.affine(1.0, -self.target_entropy)?;
-        let entropy_loss = self
-            .log_alpha
-            .as_tensor()
-            .exp()?
-            .broadcast_mul(&entropy_gap)?
-            .mean_all()?;
+        let entropy_loss =
+            self.log_alpha.as_tensor().exp()?.broadcast_mul(&entropy_gap)?.mean_all()?;
         let entropy_grad_norm = self.alpha_optimizer.minimize(&entropy_loss)?;
 
         self.update_targets()?;

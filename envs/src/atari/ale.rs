@@ -73,11 +73,7 @@ impl Emulator {
         // SAFETY: `handle` is a live emulator; `actions` holds 32 slots (ALE has 18 actions).
         let (count, width, height) = unsafe {
             let count = rlx_ale_minimal_actions(handle.as_ptr(), actions.as_mut_ptr(), 32);
-            (
-                count,
-                rlx_ale_screen_width(handle.as_ptr()),
-                rlx_ale_screen_height(handle.as_ptr()),
-            )
+            (count, rlx_ale_screen_width(handle.as_ptr()), rlx_ale_screen_height(handle.as_ptr()))
         };
         actions.truncate(count as usize);
         Ok(Emulator {

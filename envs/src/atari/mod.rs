@@ -51,8 +51,7 @@ pub fn available_games() -> Vec<String> {
         .filter_map(|e| e.ok())
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
-            name.strip_suffix(".bin")
-                .map(|rom| format!("ALE/{}-v5", camel_case(rom)))
+            name.strip_suffix(".bin").map(|rom| format!("ALE/{}-v5", camel_case(rom)))
         })
         .collect();
     games.sort();
@@ -86,10 +85,7 @@ fn snake_case(game: &str) -> String {
 
 /// Makes `ALE/<Game>-v5`.
 pub fn make(id: &str) -> Result<Box<dyn Env>> {
-    let Some(game) = id
-        .strip_prefix("ALE/")
-        .and_then(|rest| rest.strip_suffix("-v5"))
-    else {
+    let Some(game) = id.strip_prefix("ALE/").and_then(|rest| rest.strip_suffix("-v5")) else {
         bail!("Atari env ids are ALE/<Game>-v5 (e.g. ALE/Pong-v5), got `{id}`");
     };
     let rom = roms_dir().join(format!("{}.bin", snake_case(game)));
@@ -160,10 +156,7 @@ impl Resizer {
             }
             let target = &mut out[o_row * SIZE..(o_row + 1) * SIZE];
             for (value, column_weights) in target.iter_mut().zip(&self.columns) {
-                let sum: f32 = column_weights
-                    .iter()
-                    .map(|&(c, w)| w * self.row_buffer[c])
-                    .sum();
+                let sum: f32 = column_weights.iter().map(|&(c, w)| w * self.row_buffer[c]).sum();
                 *value = sum.round().clamp(0.0, 255.0);
             }
         }
@@ -200,11 +193,7 @@ impl AtariEnv {
         let (height, width) = emulator.screen_size();
         let spec = EnvSpec {
             id: id.to_string(),
-            observation_space: Space::Image {
-                channels: FRAME_STACK,
-                height: SIZE,
-                width: SIZE,
-            },
+            observation_space: Space::Image { channels: FRAME_STACK, height: SIZE, width: SIZE },
             action_space: Space::Discrete { n: actions.len() },
             max_episode_steps: None,
             reward_threshold: None,
@@ -260,11 +249,7 @@ impl AtariEnv {
 
     /// Max-pools the last two frames, resizes, and pushes the result onto the stack.
     fn push_frame(&mut self) {
-        for ((p, &a), &b) in self
-            .pooled
-            .iter_mut()
-            .zip(&self.last_frame)
-            .zip(&self.previous_frame)
+        for ((p, &a), &b) in self.pooled.iter_mut().zip(&self.last_frame).zip(&self.previous_frame)
         {
             *p = a.max(b);
         }
@@ -310,12 +295,8 @@ impl Env for AtariEnv {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
             // ale-py reloads the ROM to reseed ALE; so do we.
             let ale_seed = self.rng.random::<i32>() & i32::MAX;
-            self.emulator = Emulator::new(
-                &self.rom,
-                ale_seed,
-                STICKY_ACTION_PROBABILITY,
-                MAX_FRAMES_PER_GAME,
-            )?;
+            self.emulator =
+                Emulator::new(&self.rom, ale_seed, STICKY_ACTION_PROBABILITY, MAX_FRAMES_PER_GAME)?;
             self.game_needs_reset = true;
         }
         if self.game_needs_reset {
@@ -371,11 +352,7 @@ impl Env for AtariEnv {
         } else {
             0.0
         };
-        Ok(Step {
-            reward: clipped,
-            terminated: game_over || life_lost,
-            truncated,
-        })
+        Ok(Step { reward: clipped, terminated: game_over || life_lost, truncated })
     }
 
     fn finished_episode(&mut self) -> Option<(f64, usize)> {

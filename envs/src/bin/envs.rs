@@ -11,10 +11,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(
-    name = "envs",
-    about = "Inspect, trace and benchmark the rlx-rs environments"
-)]
+#[command(name = "envs", about = "Inspect, trace and benchmark the rlx-rs environments")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -35,11 +32,7 @@ enum Command {
         #[arg(long)]
         init_state: Option<String>,
         /// File of JSON lines, one action array per line.
-        #[arg(
-            long,
-            conflicts_with = "random_actions",
-            required_unless_present = "random_actions"
-        )]
+        #[arg(long, conflicts_with = "random_actions", required_unless_present = "random_actions")]
         actions: Option<PathBuf>,
         /// Take this many uniformly random actions (drawn from a generator seeded with --seed).
         #[arg(long)]
@@ -86,22 +79,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(env.spec())?);
             Ok(())
         }
-        Command::Trace {
-            name,
-            seed,
-            init_state,
-            actions,
-            random_actions,
-        } => trace(&name, seed, init_state.as_deref(), actions, random_actions),
-        Command::Bench {
-            name,
-            steps,
-            nr_envs,
-            env_threads,
-            seed,
-            ip,
-            port,
-        } => {
+        Command::Trace { name, seed, init_state, actions, random_actions } => {
+            trace(&name, seed, init_state.as_deref(), actions, random_actions)
+        }
+        Command::Bench { name, steps, nr_envs, env_threads, seed, ip, port } => {
             let args = envs::EnvArgs {
                 env: name,
                 nr_envs,
@@ -183,13 +164,7 @@ fn trace(
         env.set_state(&PhysicalState::from_json(&value)?, &mut observation)?;
     }
     let mut out = BufWriter::new(std::io::stdout().lock());
-    writeln!(
-        out,
-        "{}",
-        serde_json::to_string(&TraceStart {
-            observation: &observation
-        })?
-    )?;
+    writeln!(out, "{}", serde_json::to_string(&TraceStart { observation: &observation })?)?;
     for (step_index, action) in actions.iter().enumerate() {
         let step = env
             .step(action, &mut observation, &mut info)

@@ -37,13 +37,7 @@ impl Default for Acrobot {
 /// Time derivative of (theta1, theta2, theta1_dot, theta2_dot) under `torque`: the equations of Sutton &
 /// Barto's book (not the NIPS paper's, which miss a term), as Gymnasium's `book` default.
 fn derivatives(s: [f64; 4], torque: f64) -> [f64; 4] {
-    let (m1, m2, l1, lc1, lc2) = (
-        LINK_MASS_1,
-        LINK_MASS_2,
-        LINK_LENGTH_1,
-        LINK_COM_1,
-        LINK_COM_2,
-    );
+    let (m1, m2, l1, lc1, lc2) = (LINK_MASS_1, LINK_MASS_2, LINK_LENGTH_1, LINK_COM_1, LINK_COM_2);
     let (i1, i2) = (LINK_MOI, LINK_MOI);
     let g = 9.8;
     let [theta1, theta2, dtheta1, dtheta2] = s;
@@ -139,11 +133,7 @@ impl Env for Acrobot {
         // The episode ends once the tip is higher than one link length above the pivot.
         let terminated = -theta1.cos() - (theta2 + theta1).cos() > 1.0;
         self.observe(observation);
-        Ok(Step {
-            reward: if terminated { 0.0 } else { -1.0 },
-            terminated,
-            truncated: false,
-        })
+        Ok(Step { reward: if terminated { 0.0 } else { -1.0 }, terminated, truncated: false })
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {

@@ -76,11 +76,7 @@ impl Env for CartPole {
 
     fn step(&mut self, action: &[f32], observation: &mut [f32], _info: &mut [f64]) -> Result<Step> {
         let [x, x_dot, theta, theta_dot] = self.state;
-        let force = if action[0] == 1.0 {
-            FORCE_MAG
-        } else {
-            -FORCE_MAG
-        };
+        let force = if action[0] == 1.0 { FORCE_MAG } else { -FORCE_MAG };
         let (sin_theta, cos_theta) = (theta.sin(), theta.cos());
         // Barto, Sutton & Anderson (1983), with the pole's mass distributed along its length.
         let temp = (force + POLE_MASS_LENGTH * (theta_dot * theta_dot) * sin_theta) / TOTAL_MASS;
@@ -99,11 +95,7 @@ impl Env for CartPole {
             || !(-THETA_THRESHOLD..=THETA_THRESHOLD).contains(&theta);
         self.observe(observation);
         // Reward 1 on every step, the terminating one included (Gymnasium's default, not Sutton & Barto's).
-        Ok(Step {
-            reward: 1.0,
-            terminated,
-            truncated: false,
-        })
+        Ok(Step { reward: 1.0, terminated, truncated: false })
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {

@@ -97,11 +97,7 @@ impl Env for MountainCarContinuous {
         // The energy penalty uses the unclipped action.
         let energy = f64::from(action[0]).powf(2.0) * 0.1;
         let goal_bonus = if terminated { 100.0 } else { 0.0 };
-        Ok(Step {
-            reward: goal_bonus - energy,
-            terminated,
-            truncated: false,
-        })
+        Ok(Step { reward: goal_bonus - energy, terminated, truncated: false })
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {

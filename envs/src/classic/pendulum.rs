@@ -65,10 +65,7 @@ impl Env for Pendulum {
 
     fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
         super::reseed(&mut self.rng, seed);
-        self.state = [
-            self.rng.random_range(-PI..PI),
-            self.rng.random_range(-1.0..1.0),
-        ];
+        self.state = [self.rng.random_range(-PI..PI), self.rng.random_range(-1.0..1.0)];
         self.observe(observation);
         Ok(())
     }
@@ -88,11 +85,7 @@ impl Env for Pendulum {
         let new_theta_dot = (theta_dot + angular_acc * DT).clamp(-MAX_SPEED, MAX_SPEED);
         self.state = [theta + new_theta_dot * DT, new_theta_dot];
         self.observe(observation);
-        Ok(Step {
-            reward: -cost,
-            terminated: false,
-            truncated: false,
-        })
+        Ok(Step { reward: -cost, terminated: false, truncated: false })
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {

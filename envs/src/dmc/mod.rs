@@ -174,9 +174,8 @@ impl Physics {
                     qpos[adr] = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI)
                 }
                 (mjtJoint::mjJNT_BALL, true) => {
-                    let axis = unit(std::array::from_fn::<f64, 3, _>(|_| {
-                        rng.sample(StandardNormal)
-                    }));
+                    let axis =
+                        unit(std::array::from_fn::<f64, 3, _>(|_| rng.sample(StandardNormal)));
                     let half_angle = 0.5 * rng.random::<f64>() * high;
                     qpos[adr] = half_angle.cos();
                     for i in 0..3 {
@@ -184,9 +183,8 @@ impl Physics {
                     }
                 }
                 (mjtJoint::mjJNT_BALL, false) => {
-                    let quat = unit(std::array::from_fn::<f64, 4, _>(|_| {
-                        rng.sample(StandardNormal)
-                    }));
+                    let quat =
+                        unit(std::array::from_fn::<f64, 4, _>(|_| rng.sample(StandardNormal)));
                     qpos[adr..adr + 4].copy_from_slice(&quat);
                 }
                 (mjtJoint::mjJNT_FREE, false) => {
@@ -317,11 +315,7 @@ impl<T: Task> DmcEnv<T> {
             reward_threshold: None,
             info_names: Vec::new(),
         };
-        Ok(DmcEnv {
-            spec,
-            physics,
-            task,
-        })
+        Ok(DmcEnv { spec, physics, task })
     }
 }
 
@@ -346,11 +340,7 @@ impl<T: Task> Env for DmcEnv<T> {
         self.physics.step(self.physics.n_sub_steps);
         let reward = self.task.reward(&self.physics);
         self.task.observe(&self.physics, observation);
-        Ok(Step {
-            reward,
-            terminated: false,
-            truncated: false,
-        })
+        Ok(Step { reward, terminated: false, truncated: false })
     }
 
     /// Starts from `qpos`/`qvel` (plus the task state, if the task has one) as dm_control's
@@ -362,10 +352,7 @@ impl<T: Task> Env for DmcEnv<T> {
                 self.spec.id
             );
         };
-        let (nq, nv) = (
-            self.physics.data.qpos().len(),
-            self.physics.data.qvel().len(),
-        );
+        let (nq, nv) = (self.physics.data.qpos().len(), self.physics.data.qvel().len());
         if qpos.len() != nq || qvel.len() != nv {
             bail!(
                 "env `{}` has {nq} qpos and {nv} qvel values, got {} and {}",

@@ -41,17 +41,9 @@ pub struct Cartpole {
 
 impl Cartpole {
     pub fn make(task: &'static str, swing_up: bool, sparse: bool) -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: task,
-            xml_file: "cartpole.xml",
-            control_timestep: None,
-        };
+        let meta = Meta { name: task, xml_file: "cartpole.xml", control_timestep: None };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
-            Ok(Cartpole {
-                swing_up,
-                sparse,
-                pole: physics.id(BODY, "pole_1")?,
-            })
+            Ok(Cartpole { swing_up, sparse, pole: physics.id(BODY, "pole_1")? })
         })?))
     }
 }
@@ -111,15 +103,9 @@ pub struct Cheetah {
 
 impl Cheetah {
     pub fn make() -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: "cheetah-run",
-            xml_file: "cheetah.xml",
-            control_timestep: None,
-        };
+        let meta = Meta { name: "cheetah-run", xml_file: "cheetah.xml", control_timestep: None };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
-            Ok(Cheetah {
-                speed_sensor: physics.id(SENSOR, "torso_subtreelinvel")?,
-            })
+            Ok(Cheetah { speed_sensor: physics.id(SENSOR, "torso_subtreelinvel")? })
         })?))
     }
 }
@@ -166,11 +152,7 @@ pub struct Walker {
 
 impl Walker {
     pub fn make(task: &'static str, move_speed: f64) -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: task,
-            xml_file: "walker.xml",
-            control_timestep: Some(0.025),
-        };
+        let meta = Meta { name: task, xml_file: "walker.xml", control_timestep: Some(0.025) };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
             Ok(Walker {
                 move_speed,
@@ -232,11 +214,7 @@ pub struct Hopper {
 
 impl Hopper {
     pub fn make(task: &'static str, hopping: bool) -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: task,
-            xml_file: "hopper.xml",
-            control_timestep: Some(0.02),
-        };
+        let meta = Meta { name: task, xml_file: "hopper.xml", control_timestep: Some(0.02) };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
             Ok(Hopper {
                 hopping,
@@ -296,19 +274,11 @@ pub struct Reacher {
 
 impl Reacher {
     pub fn make(task: &'static str, target_size: f64) -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: task,
-            xml_file: "reacher.xml",
-            control_timestep: None,
-        };
+        let meta = Meta { name: task, xml_file: "reacher.xml", control_timestep: None };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
             let target = physics.id(GEOM, "target")?;
             physics.model_mut().geom_size_mut()[target][0] = target_size;
-            Ok(Reacher {
-                target_size,
-                target,
-                finger: physics.id(GEOM, "finger")?,
-            })
+            Ok(Reacher { target_size, target, finger: physics.id(GEOM, "finger")? })
         })?))
     }
 }
@@ -375,11 +345,8 @@ pub struct Finger {
 
 impl Finger {
     pub fn make() -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: "finger-spin",
-            xml_file: "finger.xml",
-            control_timestep: Some(0.02),
-        };
+        let meta =
+            Meta { name: "finger-spin", xml_file: "finger.xml", control_timestep: Some(0.02) };
         Ok(Box::new(DmcEnv::new(meta, |physics| {
             // The spin task lowers the hinge's damping from the model's 0.5 to 0.03.
             let hinge = physics.id(JOINT, "hinge")?;
@@ -518,16 +485,9 @@ pub struct Pendulum {
 
 impl Pendulum {
     pub fn make() -> Result<Box<dyn Env>> {
-        let meta = Meta {
-            name: "pendulum-swingup",
-            xml_file: "pendulum.xml",
-            control_timestep: None,
-        };
-        Ok(Box::new(DmcEnv::new(meta, |physics| {
-            Ok(Pendulum {
-                pole: physics.id(BODY, "pole")?,
-            })
-        })?))
+        let meta =
+            Meta { name: "pendulum-swingup", xml_file: "pendulum.xml", control_timestep: None };
+        Ok(Box::new(DmcEnv::new(meta, |physics| Ok(Pendulum { pole: physics.id(BODY, "pole")? }))?))
     }
 }
 

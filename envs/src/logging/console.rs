@@ -5,10 +5,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 /// `MM-DD HH:MM:SS` (UTC) for the start of log lines, as RL-X's logger dates them.
 pub fn timestamp() -> String {
-    let seconds = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
+    let seconds = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let (days, time_of_day) = (seconds / 86_400, seconds % 86_400);
     let (_, month, day) = civil_from_days(days as i64);
     format!(
@@ -30,11 +27,7 @@ fn civil_from_days(days: i64) -> (i64, u32, u32) {
     let day_of_year = day_of_era - (365 * year_of_era + year_of_era / 4 - year_of_era / 100);
     let month_index = (5 * day_of_year + 2) / 153;
     let day = (day_of_year - (153 * month_index + 2) / 5 + 1) as u32;
-    let month = if month_index < 10 {
-        month_index + 3
-    } else {
-        month_index - 9
-    } as u32;
+    let month = if month_index < 10 { month_index + 3 } else { month_index - 9 } as u32;
     let year = year_of_era + era * 400 + i64::from(month <= 2);
     (year, month, day)
 }
@@ -49,10 +42,7 @@ const GROUP_ORDER: [&str; 5] = ["rollout", "eval", "env_info", "steps", "time"];
 
 fn group_rank(tag: &str) -> usize {
     let group = tag.split('/').next().unwrap_or(tag);
-    GROUP_ORDER
-        .iter()
-        .position(|g| *g == group)
-        .unwrap_or(GROUP_ORDER.len())
+    GROUP_ORDER.iter().position(|g| *g == group).unwrap_or(GROUP_ORDER.len())
 }
 
 /// A value as NumPy's `format_float_positional(v, trim="-")`: positional, no trailing zeros or dot.
@@ -110,10 +100,7 @@ mod tests {
             lines[1].starts_with("│ rollout/episode_return        │ -0.33333333333 │"),
             "{table}"
         );
-        assert!(
-            lines[2].contains("time/sps") && lines[2].contains("1234 "),
-            "{table}"
-        );
+        assert!(lines[2].contains("time/sps") && lines[2].contains("1234 "), "{table}");
         assert!(lines[3].contains("loss/q_loss"), "{table}");
         assert!(lines.iter().all(|l| l.chars().count() == 50), "{table}");
     }

@@ -41,16 +41,10 @@ impl CsvLog {
         let rows: Vec<Vec<String>> = lines
             .map(|line| line.split(',').map(String::from).collect::<Vec<_>>())
             .filter(|row| {
-                row.first()
-                    .and_then(|s| s.parse::<u64>().ok())
-                    .is_some_and(|s| s <= global_step)
+                row.first().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= global_step)
             })
             .collect();
-        let log = CsvLog {
-            path: path.to_path_buf(),
-            columns,
-            rows,
-        };
+        let log = CsvLog { path: path.to_path_buf(), columns, rows };
         log.rewrite()?;
         Ok(log)
     }
@@ -68,11 +62,8 @@ impl CsvLog {
     }
 
     pub fn write_row(&mut self, step: u64, metrics: &BTreeMap<String, f64>) -> Result<()> {
-        let new_columns: Vec<String> = metrics
-            .keys()
-            .filter(|k| !self.columns.contains(k))
-            .cloned()
-            .collect();
+        let new_columns: Vec<String> =
+            metrics.keys().filter(|k| !self.columns.contains(k)).cloned().collect();
         let widened = !new_columns.is_empty();
         self.columns.extend(new_columns);
         let row: Vec<String> = self

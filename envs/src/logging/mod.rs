@@ -32,11 +32,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 const RECENT_EPISODES: usize = 100;
 
 fn default_run_name() -> String {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
-        .to_string()
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0).to_string()
 }
 
 /// Where a run is logged and what it tracks (`#[command(flatten)]` it into an algorithm's config).
@@ -78,10 +74,7 @@ impl Default for RunArgs {
 impl RunArgs {
     /// `runs/<project-name>/<exp-name>/<run-name>`.
     pub fn run_dir(&self) -> PathBuf {
-        self.runs_dir
-            .join(&self.project_name)
-            .join(&self.exp_name)
-            .join(&self.run_name)
+        self.runs_dir.join(&self.project_name).join(&self.exp_name).join(&self.run_name)
     }
 }
 
@@ -123,11 +116,8 @@ impl Logger {
             "config": config,
         });
         let config_path = run_dir.join("config.json");
-        std::fs::write(
-            &config_path,
-            serde_json::to_string_pretty(&config_json)? + "\n",
-        )
-        .with_context(|| format!("writing {}", config_path.display()))?;
+        std::fs::write(&config_path, serde_json::to_string_pretty(&config_json)? + "\n")
+            .with_context(|| format!("writing {}", config_path.display()))?;
         let csv = CsvLog::create(&run_dir.join("progress.csv"))?;
         log_line(&format!("logging to {}", run_dir.display()));
         Logger::with(run, run_dir, csv, total_timesteps, 0, 0)
@@ -144,10 +134,7 @@ impl Logger {
     ) -> Result<Logger> {
         let run_dir = run.run_dir();
         let csv = CsvLog::resume(&run_dir.join("progress.csv"), global_step)?;
-        log_line(&format!(
-            "resuming {} at step {global_step}",
-            run_dir.display()
-        ));
+        log_line(&format!("resuming {} at step {global_step}", run_dir.display()));
         Logger::with(run, run_dir, csv, total_timesteps, global_step, nr_episodes)
     }
 
@@ -161,7 +148,9 @@ impl Logger {
     ) -> Result<Logger> {
         match resumed {
             None => Logger::create(run, config, total_timesteps),
-            Some((global_step, nr_episodes)) => Logger::resume(run, total_timesteps, global_step, nr_episodes),
+            Some((global_step, nr_episodes)) => {
+                Logger::resume(run, total_timesteps, global_step, nr_episodes)
+            }
         }
     }
 
@@ -187,11 +176,7 @@ impl Logger {
         global_step: u64,
         nr_episodes: u64,
     ) -> Result<Logger> {
-        let tensorboard = if run.track_tb {
-            Some(EventWriter::create(&run_dir)?)
-        } else {
-            None
-        };
+        let tensorboard = if run.track_tb { Some(EventWriter::create(&run_dir)?) } else { None };
         let now = Instant::now();
         Ok(Logger {
             run_dir,

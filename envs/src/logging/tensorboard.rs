@@ -16,11 +16,7 @@ fn crc32c(data: &[u8]) -> u32 {
     for &byte in data {
         crc ^= u32::from(byte);
         for _ in 0..8 {
-            crc = if crc & 1 == 1 {
-                (crc >> 1) ^ 0x82F6_3B78
-            } else {
-                crc >> 1
-            };
+            crc = if crc & 1 == 1 { (crc >> 1) ^ 0x82F6_3B78 } else { crc >> 1 };
         }
     }
     !crc
@@ -48,10 +44,7 @@ fn put_bytes(out: &mut Vec<u8>, field: u32, bytes: &[u8]) {
 }
 
 fn wall_time() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
 /// `Event` with `wall_time` (field 1, double) and `step` (field 2, varint), then `rest` (already encoded).
@@ -80,11 +73,7 @@ impl EventWriter {
             .unwrap_or_else(|_| "localhost".into());
         let path = dir.join(format!("events.out.tfevents.{seconds:010}.{host}"));
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut writer = EventWriter {
-            path,
-            file: BufWriter::new(file),
-            scratch: Vec::new(),
-        };
+        let mut writer = EventWriter { path, file: BufWriter::new(file), scratch: Vec::new() };
         let mut version = Vec::new();
         put_bytes(&mut version, 3, b"brain.Event:2");
         writer.write_record(&event(0, &version))?;
@@ -119,20 +108,16 @@ impl EventWriter {
         let header = (data.len() as u64).to_le_bytes();
         self.scratch.clear();
         self.scratch.extend_from_slice(&header);
-        self.scratch
-            .extend_from_slice(&masked_crc32c(&header).to_le_bytes());
+        self.scratch.extend_from_slice(&masked_crc32c(&header).to_le_bytes());
         self.scratch.extend_from_slice(data);
-        self.scratch
-            .extend_from_slice(&masked_crc32c(data).to_le_bytes());
+        self.scratch.extend_from_slice(&masked_crc32c(data).to_le_bytes());
         self.file
             .write_all(&self.scratch)
             .with_context(|| format!("writing {}", self.path.display()))
     }
 
     pub fn flush(&mut self) -> Result<()> {
-        self.file
-            .flush()
-            .with_context(|| format!("writing {}", self.path.display()))
+        self.file.flush().with_context(|| format!("writing {}", self.path.display()))
     }
 }
 

@@ -24,12 +24,7 @@ impl Ant {
             max_episode_steps: 1000,
             reward_threshold: Some(6000.0),
         };
-        let env = MujocoEnv::new(meta, |sim| {
-            Ok(Ant {
-                version,
-                torso: sim.body_id("torso")?,
-            })
-        })?;
+        let env = MujocoEnv::new(meta, |sim| Ok(Ant { version, torso: sim.body_id("torso")? }))?;
         Ok(Box::new(env))
     }
 
@@ -88,10 +83,7 @@ impl Task for Ant {
         obs.extend(&sim.data.qpos()[2..]);
         obs.extend(sim.data.qvel());
         if self.version == Version::V5 {
-            obs.extend_clipped(
-                sim.data.cfrc_ext()[1..].iter().flatten(),
-                CONTACT_FORCE_LIMIT,
-            );
+            obs.extend_clipped(sim.data.cfrc_ext()[1..].iter().flatten(), CONTACT_FORCE_LIMIT);
         }
         obs.finish();
     }

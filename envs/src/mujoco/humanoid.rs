@@ -44,13 +44,8 @@ fn mass_center(sim: &Simulation) -> [f64; 2] {
     let masses = sim.model.body_mass();
     let positions = sim.data.xipos();
     let total: f64 = masses.iter().sum();
-    let weighted = |axis: usize| {
-        masses
-            .iter()
-            .zip(positions)
-            .map(|(m, p)| m * p[axis])
-            .sum::<f64>()
-    };
+    let weighted =
+        |axis: usize| masses.iter().zip(positions).map(|(m, p)| m * p[axis]).sum::<f64>();
     [weighted(0) / total, weighted(1) / total]
 }
 
@@ -77,9 +72,7 @@ impl Humanoid {
             max_episode_steps: 1000,
             reward_threshold: None,
         };
-        Ok(Box::new(MujocoEnv::new(meta, |_| {
-            Ok(Humanoid { version })
-        })?))
+        Ok(Box::new(MujocoEnv::new(meta, |_| Ok(Humanoid { version }))?))
     }
 }
 
@@ -145,10 +138,7 @@ impl Task for Humanoid {
                     -ctrl_cost,
                     -contact_cost,
                 ]);
-                (
-                    forward_reward + healthy_reward - (ctrl_cost + contact_cost),
-                    !healthy,
-                )
+                (forward_reward + healthy_reward - (ctrl_cost + contact_cost), !healthy)
             }
             Version::V4 => {
                 let healthy_reward = 5.0;
@@ -175,9 +165,7 @@ impl HumanoidStandup {
             max_episode_steps: 1000,
             reward_threshold: None,
         };
-        Ok(Box::new(MujocoEnv::new(meta, |_| {
-            Ok(HumanoidStandup { version })
-        })?))
+        Ok(Box::new(MujocoEnv::new(meta, |_| Ok(HumanoidStandup { version }))?))
     }
 }
 

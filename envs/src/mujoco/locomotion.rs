@@ -82,10 +82,7 @@ impl Task for PlanarWalker {
 fn hopper_is_healthy(sim: &Simulation) -> bool {
     let (qpos, qvel) = (sim.data.qpos(), sim.data.qvel());
     let (z, angle) = (qpos[1], qpos[2]);
-    let state_ok = qpos[2..]
-        .iter()
-        .chain(qvel)
-        .all(|&s| -100.0 < s && s < 100.0);
+    let state_ok = qpos[2..].iter().chain(qvel).all(|&s| -100.0 < s && s < 100.0);
     state_ok && 0.7 < z && -0.2 < angle && angle < 0.2
 }
 
@@ -107,10 +104,7 @@ impl Hopper {
             max_episode_steps: 1000,
             reward_threshold: Some(3800.0),
         };
-        let task = PlanarWalker {
-            version,
-            is_healthy: hopper_is_healthy,
-        };
+        let task = PlanarWalker { version, is_healthy: hopper_is_healthy };
         Ok(Box::new(MujocoEnv::new(meta, |_| Ok(task))?))
     }
 }
@@ -131,10 +125,7 @@ impl Walker2d {
             max_episode_steps: 1000,
             reward_threshold: None,
         };
-        let task = PlanarWalker {
-            version,
-            is_healthy: walker_is_healthy,
-        };
+        let task = PlanarWalker { version, is_healthy: walker_is_healthy };
         Ok(Box::new(MujocoEnv::new(meta, |_| Ok(task))?))
     }
 }
@@ -154,9 +145,7 @@ impl HalfCheetah {
             max_episode_steps: 1000,
             reward_threshold: Some(4800.0),
         };
-        Ok(Box::new(MujocoEnv::new(meta, |_| {
-            Ok(HalfCheetah { version })
-        })?))
+        Ok(Box::new(MujocoEnv::new(meta, |_| Ok(HalfCheetah { version }))?))
     }
 }
 

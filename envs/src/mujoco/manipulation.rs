@@ -60,10 +60,7 @@ impl Task for Reacher {
         let mut qpos = sim.qpos_with_uniform_noise(0.1);
         // The target is uniform in the disc of radius 0.2, by rejection from the square.
         let goal = loop {
-            let goal: [f64; 2] = [
-                sim.rng.random_range(-0.2..0.2),
-                sim.rng.random_range(-0.2..0.2),
-            ];
+            let goal: [f64; 2] = [sim.rng.random_range(-0.2..0.2), sim.rng.random_range(-0.2..0.2)];
             if (goal[0] * goal[0] + goal[1] * goal[1]).sqrt() < 0.2 {
                 break goal;
             }
@@ -148,10 +145,8 @@ impl Task for Pusher {
         let mut qpos = sim.init_qpos.clone();
         // The object starts at least 0.17 from the goal (at the origin).
         let object = loop {
-            let object: [f64; 2] = [
-                sim.rng.random_range(-0.3..0.0),
-                sim.rng.random_range(-0.2..0.2),
-            ];
+            let object: [f64; 2] =
+                [sim.rng.random_range(-0.3..0.0), sim.rng.random_range(-0.2..0.2)];
             if (object[0] * object[0] + object[1] * object[1]).sqrt() > 0.17 {
                 break object;
             }

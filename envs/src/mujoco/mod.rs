@@ -69,10 +69,7 @@ pub struct Simulation {
 
 impl Simulation {
     pub fn load(xml_file: &str, frame_skip: usize) -> Result<Simulation> {
-        let model = Arc::new(load_model(
-            &assets_dir().join(xml_file),
-            "Gymnasium's XMLs",
-        )?);
+        let model = Arc::new(load_model(&assets_dir().join(xml_file), "Gymnasium's XMLs")?);
         let data = MjData::new(model.clone());
         let init_qpos = data.qpos().to_vec();
         let init_qvel = data.qvel().to_vec();
@@ -129,28 +126,19 @@ impl Simulation {
     /// The default pose plus U(-scale, scale) noise per coordinate.
     pub fn qpos_with_uniform_noise(&mut self, scale: f64) -> Vec<f64> {
         let rng = &mut self.rng;
-        self.init_qpos
-            .iter()
-            .map(|x| x + rng.random_range(-scale..scale))
-            .collect()
+        self.init_qpos.iter().map(|x| x + rng.random_range(-scale..scale)).collect()
     }
 
     /// The default velocity plus U(-scale, scale) noise per coordinate.
     pub fn qvel_with_uniform_noise(&mut self, scale: f64) -> Vec<f64> {
         let rng = &mut self.rng;
-        self.init_qvel
-            .iter()
-            .map(|x| x + rng.random_range(-scale..scale))
-            .collect()
+        self.init_qvel.iter().map(|x| x + rng.random_range(-scale..scale)).collect()
     }
 
     /// The default velocity plus scale * N(0, 1) noise per coordinate.
     pub fn qvel_with_normal_noise(&mut self, scale: f64) -> Vec<f64> {
         let rng = &mut self.rng;
-        self.init_qvel
-            .iter()
-            .map(|x| x + scale * rng.sample::<f64, _>(StandardNormal))
-            .collect()
+        self.init_qvel.iter().map(|x| x + scale * rng.sample::<f64, _>(StandardNormal)).collect()
     }
 
     pub fn body_id(&self, name: &str) -> Result<usize> {
@@ -169,10 +157,7 @@ impl Simulation {
 /// version checked and its messages routed first.
 pub(crate) fn load_model(path: &std::path::Path, what: &str) -> Result<MjModel> {
     if !path.is_file() {
-        bail!(
-            "MuJoCo model {} not found: run scripts/setup (it fetches {what})",
-            path.display()
-        );
+        bail!("MuJoCo model {} not found: run scripts/setup (it fetches {what})", path.display());
     }
     check_library_version()?;
     route_mujoco_messages();
@@ -201,18 +186,13 @@ fn route_mujoco_messages() {
     fn print_once(message: &MjLogMessage) {
         static SEEN: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
         let subject = message.subject().to_string();
-        let important = matches!(
-            message.level(),
-            MjtLogLevel::mjLOG_WARNING | MjtLogLevel::mjLOG_ERROR
-        );
+        let important =
+            matches!(message.level(), MjtLogLevel::mjLOG_WARNING | MjtLogLevel::mjLOG_ERROR);
         // Gymnasium's own XMLs use this deprecated attribute; the warning says nothing about the user's run.
         if !important || subject.contains("'settotalmass' is deprecated") {
             return;
         }
-        let first = SEEN
-            .lock()
-            .map(|mut seen| seen.insert(subject.clone()))
-            .unwrap_or(true);
+        let first = SEEN.lock().map(|mut seen| seen.insert(subject.clone())).unwrap_or(true);
         if first {
             eprintln!("MuJoCo {:?}: {subject}", message.level());
         }
@@ -335,11 +315,7 @@ impl<T: Task> Env for MujocoEnv<T> {
     fn step(&mut self, action: &[f32], observation: &mut [f32], info: &mut [f64]) -> Result<Step> {
         let (reward, terminated) = self.task.step(&mut self.sim, action, info);
         self.task.observe(&self.sim, observation);
-        Ok(Step {
-            reward,
-            terminated,
-            truncated: false,
-        })
+        Ok(Step { reward, terminated, truncated: false })
     }
 
     fn set_state(&mut self, state: &PhysicalState, observation: &mut [f32]) -> Result<()> {

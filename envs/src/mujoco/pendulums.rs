@@ -19,9 +19,7 @@ impl InvertedPendulum {
             max_episode_steps: 1000,
             reward_threshold: Some(950.0),
         };
-        Ok(Box::new(MujocoEnv::new(meta, |_| {
-            Ok(InvertedPendulum { version })
-        })?))
+        Ok(Box::new(MujocoEnv::new(meta, |_| Ok(InvertedPendulum { version }))?))
     }
 }
 
@@ -83,9 +81,7 @@ impl InvertedDoublePendulum {
             max_episode_steps: 1000,
             reward_threshold: Some(9100.0),
         };
-        Ok(Box::new(MujocoEnv::new(meta, |_| {
-            Ok(InvertedDoublePendulum { version })
-        })?))
+        Ok(Box::new(MujocoEnv::new(meta, |_| Ok(InvertedDoublePendulum { version }))?))
     }
 
     /// How many constraint forces the observation holds: v5 keeps the cart's only (the others are zero).
@@ -126,10 +122,7 @@ impl Task for InvertedDoublePendulum {
             obs.push(angle.cos());
         }
         obs.extend_clipped(sim.data.qvel(), 10.0);
-        obs.extend_clipped(
-            &sim.data.qfrc_constraint()[..self.constraint_forces(sim)],
-            10.0,
-        );
+        obs.extend_clipped(&sim.data.qfrc_constraint()[..self.constraint_forces(sim)], 10.0);
         obs.finish();
     }
 
@@ -147,9 +140,6 @@ impl Task for InvertedDoublePendulum {
         if self.version == Version::V5 {
             info.copy_from_slice(&[alive_bonus, -distance_penalty, -velocity_penalty]);
         }
-        (
-            alive_bonus - distance_penalty - velocity_penalty,
-            terminated,
-        )
+        (alive_bonus - distance_penalty - velocity_penalty, terminated)
     }
 }

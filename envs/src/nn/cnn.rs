@@ -24,8 +24,16 @@ impl Conv {
         let device = Device::Cpu;
         let weight = init::orthogonal_matrix(outputs, inputs * kernel * kernel, gain, rng);
         Ok(Conv {
-            weight: Var::from_tensor(&Tensor::from_vec(weight, (outputs, inputs, kernel, kernel), &device)?)?,
-            bias: Var::from_tensor(&Tensor::zeros((1, outputs, 1, 1), candle_core::DType::F32, &device)?)?,
+            weight: Var::from_tensor(&Tensor::from_vec(
+                weight,
+                (outputs, inputs, kernel, kernel),
+                &device,
+            )?)?,
+            bias: Var::from_tensor(&Tensor::zeros(
+                (1, outputs, 1, 1),
+                candle_core::DType::F32,
+                &device,
+            )?)?,
             stride,
         })
     }
@@ -86,7 +94,8 @@ impl NatureCnn {
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        let mut vars: Vec<Var> = self.convs.iter().flat_map(|c| [c.weight.clone(), c.bias.clone()]).collect();
+        let mut vars: Vec<Var> =
+            self.convs.iter().flat_map(|c| [c.weight.clone(), c.bias.clone()]).collect();
         vars.extend(self.hidden.vars());
         vars.extend(self.output.vars());
         vars

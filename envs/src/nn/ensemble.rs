@@ -33,11 +33,7 @@ pub struct EnsembleMlp {
 
 impl EnsembleMlp {
     pub fn new(sizes: &[usize], parallel: bool) -> EnsembleMlp {
-        EnsembleMlp {
-            sizes: sizes.to_vec(),
-            parallel,
-            hidden: Mutex::new(Vec::new()),
-        }
+        EnsembleMlp { sizes: sizes.to_vec(), parallel, hidden: Mutex::new(Vec::new()) }
     }
 
     /// Parameters of one member: every layer's weights and biases.
@@ -88,11 +84,7 @@ fn split_members<R: Send>(
     outs: Vec<(&mut [f32], usize)>,
     work: impl Fn(std::ops::Range<usize>, Vec<&mut [f32]>) -> R + Sync,
 ) -> Vec<R> {
-    let half = if parallel && members > 1 {
-        members / 2
-    } else {
-        members
-    };
+    let half = if parallel && members > 1 { members / 2 } else { members };
     let (mut first, mut second) = (Vec::new(), Vec::new());
     for (out, per_member) in outs {
         let (a, b) = out.split_at_mut(half * per_member);
@@ -439,12 +431,9 @@ mod tests {
             &Tensor::from_vec(values(members * row, 0.1), (members, row), &device).unwrap(),
         )
         .unwrap();
-        let weights = Tensor::from_vec(
-            values(members * batch * 2, 0.2),
-            (members, batch, 2),
-            &device,
-        )
-        .unwrap();
+        let weights =
+            Tensor::from_vec(values(members * batch * 2, 0.2), (members, batch, 2), &device)
+                .unwrap();
         let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
         let expected = reference(x.as_tensor(), params.as_tensor(), &sizes);
         let expected_grads = loss(&expected).backward().unwrap();
@@ -465,18 +454,9 @@ mod tests {
         }
         let frozen = x
             .as_tensor()
-            .apply_op2(
-                &params.as_tensor().detach(),
-                EnsembleMlp::new(&sizes, false),
-            )
+            .apply_op2(&params.as_tensor().detach(), EnsembleMlp::new(&sizes, false))
             .unwrap();
-        let grads = frozen
-            .sum(D::Minus1)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let grads = frozen.sum(D::Minus1).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&params).is_none() && grads.get(&x).is_some());
     }
 
@@ -485,9 +465,7 @@ mod tests {
         let device = Device::Cpu;
         let x = Tensor::zeros((5, 3), candle_core::DType::F32, &device).unwrap();
         let params = Tensor::zeros((2, 10), candle_core::DType::F32, &device).unwrap();
-        let error = x
-            .apply_op2(&params, EnsembleMlp::new(&[4, 6, 1], false))
-            .unwrap_err();
+        let error = x.apply_op2(&params, EnsembleMlp::new(&[4, 6, 1], false)).unwrap_err();
         assert!(error.to_string().contains("do not fit"), "{error}");
     }
 }

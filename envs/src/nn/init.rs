@@ -12,7 +12,12 @@ pub fn pytorch_uniform(fan_in: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32
 
 /// `n` values ~ U(-limit, limit), limit = sqrt(3 scale / fan_in): the uniform variance scaling of Haiku
 /// and Flax (variance scale / fan_in).
-pub fn variance_scaling_uniform(fan_in: usize, n: usize, scale: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
+pub fn variance_scaling_uniform(
+    fan_in: usize,
+    n: usize,
+    scale: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<f32> {
     let limit = (3.0 * scale / fan_in as f64).sqrt() as f32;
     (0..n).map(|_| rng.random_range(-limit..limit)).collect()
 }
@@ -24,9 +29,8 @@ pub fn variance_scaling_uniform(fan_in: usize, n: usize, scale: f64, rng: &mut C
 pub fn orthogonal_matrix(rows: usize, cols: usize, gain: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
     let (tall, short) = (rows.max(cols), rows.min(cols));
     // `columns[j]` is column j of a tall (tall x short) matrix.
-    let mut columns: Vec<Vec<f64>> = (0..short)
-        .map(|_| (0..tall).map(|_| StandardNormal.sample(rng)).collect())
-        .collect();
+    let mut columns: Vec<Vec<f64>> =
+        (0..short).map(|_| (0..tall).map(|_| StandardNormal.sample(rng)).collect()).collect();
     for j in 0..short {
         for k in 0..j {
             let (done, rest) = columns.split_at_mut(j);
@@ -65,9 +69,13 @@ mod tests {
             for a in 0..small {
                 for b in 0..small {
                     let dot: f64 = if rows >= cols {
-                        (0..rows).map(|i| f64::from(w[i * cols + a]) * f64::from(w[i * cols + b])).sum()
+                        (0..rows)
+                            .map(|i| f64::from(w[i * cols + a]) * f64::from(w[i * cols + b]))
+                            .sum()
                     } else {
-                        (0..cols).map(|j| f64::from(w[a * cols + j]) * f64::from(w[b * cols + j])).sum()
+                        (0..cols)
+                            .map(|j| f64::from(w[a * cols + j]) * f64::from(w[b * cols + j]))
+                            .sum()
                     };
                     let expected = if a == b { gain * gain } else { 0.0 };
                     assert!((dot - expected).abs() < 1e-5, "{rows}x{cols} [{a},{b}] = {dot}");
@@ -84,7 +92,8 @@ mod tests {
         let values = variance_scaling_uniform(fan_in, 20_000, scale, &mut rng);
         let limit = (3.0 * scale / fan_in as f64).sqrt();
         assert!(values.iter().all(|&v| f64::from(v).abs() <= limit));
-        let variance = values.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / values.len() as f64;
+        let variance =
+            values.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / values.len() as f64;
         assert!((variance - scale / fan_in as f64).abs() < 0.002, "{variance}");
     }
 }

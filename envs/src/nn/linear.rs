@@ -70,7 +70,15 @@ impl CustomOp3 for FusedLinear {
                 with_f32(op, w, |w_data| {
                     let w_t = (1, outputs as isize);
                     let dy_strides = (outputs as isize, 1);
-                    matmul((rows, inputs, outputs), &mut dx, false, dy_data, dy_strides, w_data, w_t);
+                    matmul(
+                        (rows, inputs, outputs),
+                        &mut dx,
+                        false,
+                        dy_data,
+                        dy_strides,
+                        w_data,
+                        w_t,
+                    );
                     Ok(())
                 })?;
                 Some(Tensor::from_vec(dx, (rows, inputs), x.device())?)
@@ -83,7 +91,15 @@ impl CustomOp3 for FusedLinear {
                 with_f32(op, x, |x_data| {
                     let x_t = (1, inputs as isize);
                     let dy_strides = (outputs as isize, 1);
-                    matmul((inputs, outputs, rows), &mut dw, false, x_data, x_t, dy_data, dy_strides);
+                    matmul(
+                        (inputs, outputs, rows),
+                        &mut dw,
+                        false,
+                        x_data,
+                        x_t,
+                        dy_data,
+                        dy_strides,
+                    );
                     Ok(())
                 })?;
                 let mut db = vec![0.0f32; outputs];
@@ -113,7 +129,11 @@ pub struct Linear {
 impl Linear {
     /// PyTorch's `nn.Linear` default: weight and bias ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)), weights drawn
     /// first, so returns are comparable with SB3 (candle-nn's Kaiming-normal weights are 2.45x larger).
-    pub fn pytorch_default(inputs: usize, outputs: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Linear> {
+    pub fn pytorch_default(
+        inputs: usize,
+        outputs: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<Linear> {
         let weight = init::pytorch_uniform(inputs, inputs * outputs, rng);
         let bias = init::pytorch_uniform(inputs, outputs, rng);
         Linear::from_values(weight, bias, inputs, outputs)
@@ -183,10 +203,7 @@ impl Linear {
 
     /// A layer of the first two of `vars` (weight, bias), sharing their storage.
     pub fn from_vars(vars: &[Var]) -> Linear {
-        Linear {
-            weight: vars[0].clone(),
-            bias: vars[1].clone(),
-        }
+        Linear { weight: vars[0].clone(), bias: vars[1].clone() }
     }
 }
 
@@ -266,26 +283,26 @@ mod tests {
     #[test]
     fn fused_linear_matches_candles_own_ops() {
         let device = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::from_vec(values(5 * 3, 0.1), (5, 3), &device).unwrap()).unwrap();
-        let w = Var::from_tensor(&Tensor::from_vec(values(3 * 4, 0.05), (3, 4), &device).unwrap()).unwrap();
+        let x = Var::from_tensor(&Tensor::from_vec(values(5 * 3, 0.1), (5, 3), &device).unwrap())
+            .unwrap();
+        let w = Var::from_tensor(&Tensor::from_vec(values(3 * 4, 0.05), (3, 4), &device).unwrap())
+            .unwrap();
         let b = Var::from_tensor(&Tensor::from_vec(values(4, 0.3), 4, &device).unwrap()).unwrap();
         let weights = Tensor::from_vec(values(5 * 4, 0.2), (5, 4), &device).unwrap();
         let fused = x.as_tensor().apply_op3(w.as_tensor(), b.as_tensor(), FusedLinear).unwrap();
-        let reference = x
-            .as_tensor()
-            .matmul(w.as_tensor())
-            .unwrap()
-            .broadcast_add(b.as_tensor())
-            .unwrap();
+        let reference =
+            x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
         assert!(close(&fused, &reference, 1e-5));
         let fused_grads = (fused * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        let reference_grads = (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let reference_grads =
+            (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
         for var in [&x, &w, &b] {
             let (ours, theirs) = (fused_grads.get(var).unwrap(), reference_grads.get(var).unwrap());
             assert!(close(ours, theirs, 1e-5), "gradient of {:?}", var.dims());
         }
         let layer = Linear { weight: w.clone(), bias: b.clone() };
-        let grads = layer.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        let grads =
+            layer.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&w).is_none() && grads.get(&b).is_none() && grads.get(&x).is_some());
     }
 
@@ -311,7 +328,10 @@ mod tests {
         let copy = mlp.duplicate().unwrap();
         let x = Tensor::from_vec(values(6, 0.1), (2, 3), &Device::Cpu).unwrap();
         assert!(close(&mlp.forward(&x).unwrap(), &copy.forward(&x).unwrap(), 0.0 + f32::EPSILON));
-        copy.layers[0].bias.set(&Tensor::ones(4, candle_core::DType::F32, &Device::Cpu).unwrap()).unwrap();
+        copy.layers[0]
+            .bias
+            .set(&Tensor::ones(4, candle_core::DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
         assert!(!close(&mlp.forward(&x).unwrap(), &copy.forward(&x).unwrap(), 1e-6));
     }
 }

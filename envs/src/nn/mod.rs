@@ -54,7 +54,11 @@ pub fn batch(values: &[f32], cols: usize) -> candle_core::Result<Tensor> {
 
 /// A (rows, cols) tensor of standard normal noise, drawn from the run's seeded generator (candle's own
 /// CPU generator cannot be seeded).
-pub fn standard_normal(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Tensor> {
+pub fn standard_normal(
+    rows: usize,
+    cols: usize,
+    rng: &mut ChaCha8Rng,
+) -> candle_core::Result<Tensor> {
     let values: Vec<f32> = (0..rows * cols).map(|_| rng.sample(StandardNormal)).collect();
     Tensor::from_vec(values, (rows, cols), &Device::Cpu)
 }

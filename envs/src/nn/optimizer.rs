@@ -82,12 +82,24 @@ fn adam_kernel(s: &AdamStep, param: &mut [f32], grad: &[f32], m: &mut [f32], v: 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn adam_kernel_avx512(s: &AdamStep, param: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) -> f32 {
+unsafe fn adam_kernel_avx512(
+    s: &AdamStep,
+    param: &mut [f32],
+    grad: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) -> f32 {
     adam_kernel_portable(s, param, grad, m, v)
 }
 
 #[inline(always)]
-fn adam_kernel_portable(s: &AdamStep, param: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32]) -> f32 {
+fn adam_kernel_portable(
+    s: &AdamStep,
+    param: &mut [f32],
+    grad: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) -> f32 {
     let n = param.len().min(grad.len()).min(m.len()).min(v.len());
     let (param, grad, m, v) = (&mut param[..n], &grad[..n], &mut m[..n], &mut v[..n]);
     for i in 0..n {
@@ -156,7 +168,10 @@ impl Adam {
         let mut gradients = Vec::with_capacity(self.params.len());
         for param in &self.params {
             let Some(grad) = stores.iter().find_map(|grads| grads.get(param)) else {
-                bail!("no gradient for a parameter of shape {:?}: it does not affect the loss", param.dims());
+                bail!(
+                    "no gradient for a parameter of shape {:?}: it does not affect the loss",
+                    param.dims()
+                );
             };
             gradients.push(grad.contiguous()?);
         }
@@ -166,7 +181,8 @@ impl Adam {
             Some(max_norm) => {
                 let mut squared_norm = 0.0;
                 for grad in &gradients {
-                    squared_norm += f64::from(super::with_f32("gradient", grad, |g| Ok(sum_of_squares(g)))?);
+                    squared_norm +=
+                        f64::from(super::with_f32("gradient", grad, |g| Ok(sum_of_squares(g)))?);
                 }
                 let norm = squared_norm.sqrt();
                 Some((norm, if norm > max_norm { max_norm / norm } else { 1.0 }))
@@ -305,17 +321,23 @@ mod tests {
         let (a2, b2) = (zeros(3), zeros(2));
         let mut split = Adam::new(vec![a.clone(), b.clone()], 0.01);
         let mut whole = Adam::new(vec![a2.clone(), b2.clone()], 0.01);
-        let n1 = split.step(&[quadratic(&a).backward().unwrap(), quadratic(&b).backward().unwrap()]).unwrap();
+        let n1 = split
+            .step(&[quadratic(&a).backward().unwrap(), quadratic(&b).backward().unwrap()])
+            .unwrap();
         let n2 = whole.minimize(&(quadratic(&a2) + quadratic(&b2)).unwrap()).unwrap();
         assert_eq!(n1, n2);
-        assert_eq!(a.as_tensor().to_vec1::<f32>().unwrap(), a2.as_tensor().to_vec1::<f32>().unwrap());
+        assert_eq!(
+            a.as_tensor().to_vec1::<f32>().unwrap(),
+            a2.as_tensor().to_vec1::<f32>().unwrap()
+        );
         let error = Adam::new(vec![zeros(1)], 0.1).minimize(&quadratic(&a)).unwrap_err();
         assert!(error.to_string().contains("no gradient"), "{error}");
     }
 
     #[test]
     fn polyak_moves_targets_by_tau_and_copies_are_exact() {
-        let target = Var::from_tensor(&Tensor::new(&[0.0f32, 10.0], &Device::Cpu).unwrap()).unwrap();
+        let target =
+            Var::from_tensor(&Tensor::new(&[0.0f32, 10.0], &Device::Cpu).unwrap()).unwrap();
         let source = Var::from_tensor(&Tensor::new(&[1.0f32, 0.0], &Device::Cpu).unwrap()).unwrap();
         polyak_update(std::slice::from_ref(&target), std::slice::from_ref(&source), 0.25).unwrap();
         assert_eq!(target.as_tensor().to_vec1::<f32>().unwrap(), [0.25, 7.5]);

@@ -70,7 +70,8 @@ impl SquashedGaussianPolicy {
         let u = (&mean + log_std.exp()?.mul(noise)?)?;
         let action = u.tanh()?;
         // log N(u; mean, std) = -noise^2 / 2 - log std - log(2 pi) / 2
-        let gaussian_log_prob = ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
+        let gaussian_log_prob =
+            ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
         // log(1 - a^2 + 1e-6), the tanh's change of variables (1e-6 keeps it finite at |a| = 1)
         let squash_correction = action.sqr()?.affine(-1.0, 1.0 + 1e-6)?.log()?;
         let log_prob = (gaussian_log_prob - squash_correction)?.sum(D::Minus1)?;
@@ -78,12 +79,21 @@ impl SquashedGaussianPolicy {
     }
 
     /// A fresh sample for each row of `obs` (rows, obs_dim): noise drawn here, from `rng`.
-    pub fn sample_fresh(&self, obs: &Tensor, rng: &mut ChaCha8Rng) -> candle_core::Result<SquashedSample> {
+    pub fn sample_fresh(
+        &self,
+        obs: &Tensor,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<SquashedSample> {
         self.sample(obs, &self.noise(obs.dim(0)?, rng)?)
     }
 
     /// Exploration: actions in [-1, 1] sampled for each row of the flat `observations`.
-    pub fn act(&self, observations: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
+    pub fn act(
+        &self,
+        observations: &[f32],
+        obs_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<f32>> {
         let obs = batch(observations, obs_dim)?;
         Ok(self.sample_fresh(&obs, rng)?.action.flatten_all()?.to_vec1()?)
     }
@@ -124,7 +134,8 @@ pub struct TemperatureStep {
 
 impl Temperature {
     pub fn new(target_entropy: f64, learning_rate: f64) -> candle_core::Result<Temperature> {
-        let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu)?)?;
+        let log_alpha =
+            Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu)?)?;
         Ok(Temperature {
             optimizer: Adam::new(vec![log_alpha.clone()], learning_rate),
             log_alpha,
@@ -200,7 +211,11 @@ impl StochasticPolicy {
             false => {
                 let log_std = vec![std_dev.ln() as f32; action_dim];
                 PolicyHead::Gaussian {
-                    log_std: Var::from_tensor(&Tensor::from_vec(log_std, action_dim, &Device::Cpu)?)?,
+                    log_std: Var::from_tensor(&Tensor::from_vec(
+                        log_std,
+                        action_dim,
+                        &Device::Cpu,
+                    )?)?,
                 }
             }
         };
@@ -225,11 +240,17 @@ impl StochasticPolicy {
     }
 
     /// Samples one action per row of the flat `observations`, with its log-probability.
-    pub fn act(&self, observations: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<ActingSample> {
+    pub fn act(
+        &self,
+        observations: &[f32],
+        obs_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<ActingSample> {
         let outputs = self.outputs(&batch(observations, obs_dim)?)?;
         let dim = self.action_dim;
         let rows = observations.len() / obs_dim;
-        let (mut actions, mut log_probs) = (Vec::with_capacity(rows * dim), Vec::with_capacity(rows));
+        let (mut actions, mut log_probs) =
+            (Vec::with_capacity(rows * dim), Vec::with_capacity(rows));
         match &self.head {
             PolicyHead::Gaussian { .. } => {
                 let stds = self.std_devs()?;
@@ -269,7 +290,9 @@ impl StochasticPolicy {
         let outputs = self.outputs(&batch(observations, obs_dim)?)?;
         Ok(match &self.head {
             PolicyHead::Gaussian { .. } => outputs,
-            PolicyHead::Categorical => outputs.chunks_exact(self.action_dim).map(|l| argmax(l) as f32).collect(),
+            PolicyHead::Categorical => {
+                outputs.chunks_exact(self.action_dim).map(|l| argmax(l) as f32).collect()
+            }
         })
     }
 
@@ -282,8 +305,8 @@ impl StochasticPolicy {
                 let log_std = log_std.as_tensor();
                 let z = actions.sub(&outputs)?.broadcast_div(&log_std.exp()?)?;
                 // log N(a; mean, std) = -z^2 / 2 - log std - log(2 pi) / 2, summed over dimensions.
-                let log_prob =
-                    ((z.sqr()? * -0.5)?.broadcast_sub(log_std)? - HALF_LOG_TWO_PI)?.sum(D::Minus1)?;
+                let log_prob = ((z.sqr()? * -0.5)?.broadcast_sub(log_std)? - HALF_LOG_TWO_PI)?
+                    .sum(D::Minus1)?;
                 let entropy = (log_std + (0.5 + HALF_LOG_TWO_PI))?.sum_keepdim(0)?;
                 Ok(Evaluation { log_prob, entropy })
             }
@@ -320,7 +343,16 @@ fn argmax(values: &[f32]) -> usize {
     values
         .iter()
         .enumerate()
-        .fold((0, f32::NEG_INFINITY), |(best, max), (i, &v)| if v > max { (i, v) } else { (best, max) })
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |(best, max), (i, &v)| {
+                if v > max {
+                    (i, v)
+                } else {
+                    (best, max)
+                }
+            },
+        )
         .0
 }
 
@@ -330,7 +362,12 @@ pub struct ValueCritic {
 }
 
 impl ValueCritic {
-    pub fn new(obs_dim: usize, image: Option<[usize; 3]>, hidden: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<ValueCritic> {
+    pub fn new(
+        obs_dim: usize,
+        image: Option<[usize; 3]>,
+        hidden: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<ValueCritic> {
         Ok(ValueCritic { net: Torso::orthogonal(obs_dim, image, hidden, 1, 1.0, rng)? })
     }
 
@@ -388,7 +425,9 @@ mod tests {
         }
         assert!((total - 1.0).abs() < 1e-5, "{total}");
         let sample = policy.act(&[0.1, 0.2, -0.3], 3, &mut rng).unwrap();
-        assert!(sample.actions[0] >= 0.0 && sample.actions[0] < 4.0 && sample.actions[0].fract() == 0.0);
+        assert!(
+            sample.actions[0] >= 0.0 && sample.actions[0] < 4.0 && sample.actions[0].fract() == 0.0
+        );
         assert!((f64::from(sample.log_probs[0]).exp() - 0.25).abs() < 0.01);
     }
 
@@ -400,9 +439,13 @@ mod tests {
         let policy = SquashedGaussianPolicy::new(3, 2, 8, (-20.0, 2.0), &mut rng).unwrap();
         let obs = batch(&[0.5, -0.1, 0.2], 3).unwrap();
         let (mean, log_std) = policy.gaussian(&obs).unwrap();
-        let (mean, log_std): (Vec<f32>, Vec<f32>) =
-            (mean.flatten_all().unwrap().to_vec1().unwrap(), log_std.flatten_all().unwrap().to_vec1().unwrap());
-        let sample = policy.sample(&obs, &Tensor::zeros((1, 2), candle_core::DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let (mean, log_std): (Vec<f32>, Vec<f32>) = (
+            mean.flatten_all().unwrap().to_vec1().unwrap(),
+            log_std.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        let sample = policy
+            .sample(&obs, &Tensor::zeros((1, 2), candle_core::DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
         let expected: f64 = (0..2)
             .map(|i| {
                 let a = f64::from(mean[i]).tanh();
@@ -422,7 +465,11 @@ mod tests {
         let mut temperature = Temperature::new(-1.0, 0.1).unwrap();
         let log_prob = Tensor::new(&[2.0f32, 4.0], &Device::Cpu).unwrap(); // entropy -3 < -1
         let step = temperature.update(&log_prob).unwrap();
-        assert!((step.entropy + 3.0).abs() < 1e-6 && (step.loss + 2.0).abs() < 1e-6, "{}", step.loss);
+        assert!(
+            (step.entropy + 3.0).abs() < 1e-6 && (step.loss + 2.0).abs() < 1e-6,
+            "{}",
+            step.loss
+        );
         assert!(temperature.alpha().unwrap() > 1.0);
     }
 }

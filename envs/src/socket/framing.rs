@@ -108,10 +108,7 @@ impl MessageReader {
     pub fn next_json(&mut self, stream: &mut impl Read) -> Result<serde_json::Value, ReadError> {
         loop {
             let pending = self.pending();
-            let skip = pending
-                .iter()
-                .take_while(|b| b.is_ascii_whitespace())
-                .count();
+            let skip = pending.iter().take_while(|b| b.is_ascii_whitespace()).count();
             if skip > 0 {
                 self.consume(skip);
                 continue;
@@ -171,10 +168,7 @@ impl MessageReader {
 
 /// Little-endian f32s of `payload`.
 pub fn f32s(payload: &[u8]) -> Vec<f32> {
-    payload
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect()
+    payload.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
 }
 
 /// A binary frame: length, kind, payload.
@@ -212,17 +206,12 @@ mod tests {
         for piece in [1, 3, 7, 1000] {
             let mut stream = Trickle { bytes: text, piece };
             let mut reader = MessageReader::default();
-            let values: Vec<_> = (0..3)
-                .map(|_| reader.next_json(&mut stream).unwrap())
-                .collect();
+            let values: Vec<_> = (0..3).map(|_| reader.next_json(&mut stream).unwrap()).collect();
             assert_eq!(values[0]["a"], "}{\"");
             assert_eq!(values[0]["b"][1]["c"], 2);
             assert_eq!(values[1]["d"], 3);
             assert_eq!(values[2]["e"], 4);
-            assert!(matches!(
-                reader.next_json(&mut stream),
-                Err(ReadError::Disconnected)
-            ));
+            assert!(matches!(reader.next_json(&mut stream), Err(ReadError::Disconnected)));
         }
     }
 
@@ -232,9 +221,7 @@ mod tests {
         let err = reader.next_json(&mut &b"hello"[..]).unwrap_err();
         assert!(matches!(err, ReadError::Malformed(m) if m.contains("expected a JSON object")));
         let mut reader = MessageReader::default();
-        let err = reader
-            .next_json(&mut &br#"{"observation": [NaN]}"#[..])
-            .unwrap_err();
+        let err = reader.next_json(&mut &br#"{"observation": [NaN]}"#[..]).unwrap_err();
         assert!(matches!(err, ReadError::Malformed(m) if m.contains("NaN")));
         let mut reader = MessageReader::default();
         let err = reader.next_json(&mut &br#"{"a": 1,}"#[..]).unwrap_err();
@@ -245,10 +232,7 @@ mod tests {
     fn frames_split_and_coalesced() {
         let mut bytes = frame(1, &[1, 2, 3]);
         bytes.extend(frame(2, &[]));
-        let mut stream = Trickle {
-            bytes: &bytes,
-            piece: 2,
-        };
+        let mut stream = Trickle { bytes: &bytes, piece: 2 };
         let mut reader = MessageReader::default();
         assert_eq!(reader.next_frame(&mut stream).unwrap(), (1, vec![1, 2, 3]));
         assert_eq!(reader.next_frame(&mut stream).unwrap(), (2, vec![]));

@@ -122,10 +122,7 @@ impl SocketEnv {
         let timeout = self.options.step_timeout;
         let connection = self.connection.as_mut().expect("connected");
         let result = match self.handshake.framing {
-            Framing::Json => connection
-                .reader
-                .next_json(&mut connection.stream)
-                .map(Message::Json),
+            Framing::Json => connection.reader.next_json(&mut connection.stream).map(Message::Json),
             Framing::Binary => connection
                 .reader
                 .next_frame(&mut connection.stream)
@@ -200,11 +197,7 @@ fn wait_for_client(
 ) -> Result<(Connection, Handshake)> {
     log_line(&format!(
         "socket env: waiting for client on port {port}{}",
-        if expected.is_some() {
-            " to reconnect"
-        } else {
-            ""
-        }
+        if expected.is_some() { " to reconnect" } else { "" }
     ));
     let (stream, peer) = listener
         .accept()
@@ -214,10 +207,7 @@ fn wait_for_client(
         .set_read_timeout(options.step_timeout)
         .with_context(|| format!("socket env on port {port}: setting the read timeout"))?;
     // The handshake is JSON in both framings.
-    let mut connection = Connection {
-        stream,
-        reader: MessageReader::default(),
-    };
+    let mut connection = Connection { stream, reader: MessageReader::default() };
     let value = match connection.reader.next_json(&mut connection.stream) {
         Ok(value) => value,
         Err(ReadError::Disconnected) => {
@@ -296,10 +286,7 @@ fn json_floats(value: &Value, key: &str) -> Result<Vec<f32>, String> {
 fn shorten(value: &Value) -> String {
     let text = value.to_string();
     if text.len() > 200 {
-        format!(
-            "{}...",
-            &text[..text.char_indices().nth(200).map_or(text.len(), |(i, _)| i)]
-        )
+        format!("{}...", &text[..text.char_indices().nth(200).map_or(text.len(), |(i, _)| i)])
     } else {
         text
     }
@@ -352,21 +339,13 @@ impl Env for SocketEnv {
                 frame(KIND_ACTION, &payload)
             }
         };
-        let reply = if self.write(&request) {
-            self.read("reply to an action")?
-        } else {
-            None
-        };
+        let reply = if self.write(&request) { self.read("reply to an action")? } else { None };
         let Some(reply) = reply else {
             // Mid-episode disconnect: the episode ends here, truncated, at the last observation we had.
             self.lost_client()?;
             observation.copy_from_slice(&self.last_observation);
             info.fill(0.0);
-            return Ok(Step {
-                reward: 0.0,
-                terminated: false,
-                truncated: true,
-            });
+            return Ok(Step { reward: 0.0, terminated: false, truncated: true });
         };
         let extras = self.handshake.extra_value_names.len();
         let (values, reward, terminated, truncated, extra_values) = match reply {
@@ -414,9 +393,8 @@ impl Env for SocketEnv {
                 )
             }
             Message::Frame(kind, _) => {
-                return Err(self.problem(format!(
-                    "expected a step frame (kind {KIND_STEP}), got kind {kind}"
-                )))
+                return Err(self
+                    .problem(format!("expected a step frame (kind {KIND_STEP}), got kind {kind}")))
             }
         };
         if !reward.is_finite() {
@@ -434,11 +412,7 @@ impl Env for SocketEnv {
             }
         }
         self.take_observation(&values, observation)?;
-        Ok(Step {
-            reward,
-            terminated,
-            truncated,
-        })
+        Ok(Step { reward, terminated, truncated })
     }
 }
 
@@ -455,10 +429,8 @@ pub fn make_socket_envs(
                 .with_context(|| format!("port {} + {i} is past 65535", options.port))
         })
         .collect::<Result<_>>()?;
-    let listeners = ports
-        .iter()
-        .map(|&port| listen(&options.ip, port))
-        .collect::<Result<Vec<_>>>()?;
+    let listeners =
+        ports.iter().map(|&port| listen(&options.ip, port)).collect::<Result<Vec<_>>>()?;
     let mut envs: Vec<Box<dyn Env>> = Vec::with_capacity(count);
     for (listener, port) in listeners.into_iter().zip(ports) {
         let env = SocketEnv::accept(listener, port, options)?;

@@ -40,9 +40,6 @@ pub fn assert_step(
         step.reward,
         expected.reward
     );
-    assert_eq!(
-        step.terminated, expected.terminated,
-        "{context}: terminated"
-    );
+    assert_eq!(step.terminated, expected.terminated, "{context}: terminated");
     assert_eq!(step.truncated, expected.truncated, "{context}: truncated");
 }

@@ -85,7 +85,8 @@ impl CustomOp3 for LayerNormTanh {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let units = units_of(xl.dims(), sl.dims(), bl.dims())?;
         let op = self.name();
-        let (x, scale, shift) = (f32_slice(op, x, xl)?, f32_slice(op, scale, sl)?, f32_slice(op, shift, bl)?);
+        let (x, scale, shift) =
+            (f32_slice(op, x, xl)?, f32_slice(op, scale, sl)?, f32_slice(op, shift, bl)?);
         let mut y = x.to_vec();
         for out in y.chunks_exact_mut(units) {
             normalise(out, HAIKU_EPSILON);
@@ -170,10 +171,7 @@ impl DropoutLayerNorm {
                 next += 1.0;
             }
         }
-        DropoutLayerNorm {
-            dropped,
-            keep_scale: (1.0 / (1.0 - rate)) as f32,
-        }
+        DropoutLayerNorm { dropped, keep_scale: (1.0 / (1.0 - rate)) as f32 }
     }
 
     /// h after dropout, one member-row at a time in `row` (the dropped ones among `offset..offset+units`).
@@ -217,17 +215,15 @@ impl CustomOp3 for DropoutLayerNorm {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let [members, batch, units] = dimensions(hl.dims(), sl.dims(), bl.dims())?;
         let op = self.name();
-        let (h, scale, shift) = (f32_slice(op, h, hl)?, f32_slice(op, scale, sl)?, f32_slice(op, shift, bl)?);
+        let (h, scale, shift) =
+            (f32_slice(op, h, hl)?, f32_slice(op, scale, sl)?, f32_slice(op, shift, bl)?);
         let mut y = vec![0.0f32; members * batch * units];
         let mut cursor = 0;
         for (r, row) in y.chunks_exact_mut(units).enumerate() {
             let e = r / batch;
             self.dropped_row(h, r * units, &mut cursor, row);
             normalise(row, FLAX_EPSILON);
-            let (g, b) = (
-                &scale[e * units..(e + 1) * units],
-                &shift[e * units..(e + 1) * units],
-            );
+            let (g, b) = (&scale[e * units..(e + 1) * units], &shift[e * units..(e + 1) * units]);
             for ((v, g), b) in row.iter_mut().zip(g).zip(b) {
                 *v = (*v * g + b).max(0.0);
             }
@@ -307,7 +303,6 @@ mod tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-
     fn var(values: Vec<f32>, shape: &[usize]) -> Var {
         Var::from_tensor(&Tensor::from_vec(values, shape, &Device::Cpu).unwrap()).unwrap()
     }
@@ -317,9 +312,7 @@ mod tests {
     fn layer_norm_tanh_matches_candles_own_ops() {
         let (rows, units) = (4, 10);
         let values = |n: usize, s: f32, o: f32| -> Vec<f32> {
-            (0..n)
-                .map(|i| ((i * 37 % 17) as f32 - 8.0) * s + o)
-                .collect()
+            (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * s + o).collect()
         };
         let x = var(values(rows * units, 0.3, 0.2), &[rows, units]);
         let scale = var(values(units, 0.05, 1.0), &[units]);
@@ -328,9 +321,7 @@ mod tests {
             Tensor::from_vec(values(rows * units, 0.2, 0.1), (rows, units), &Device::Cpu).unwrap();
         let reference = {
             let x = x.as_tensor();
-            let centred = x
-                .broadcast_sub(&x.mean_keepdim(D::Minus1).unwrap())
-                .unwrap();
+            let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1).unwrap()).unwrap();
             let variance = centred.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
             centred
                 .broadcast_div(&(variance + HAIKU_EPSILON as f64).unwrap().sqrt().unwrap())
@@ -342,10 +333,8 @@ mod tests {
                 .tanh()
                 .unwrap()
         };
-        let ours = x
-            .as_tensor()
-            .apply_op3(scale.as_tensor(), shift.as_tensor(), LayerNormTanh)
-            .unwrap();
+        let ours =
+            x.as_tensor().apply_op3(scale.as_tensor(), shift.as_tensor(), LayerNormTanh).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
             let (a, b) = (
                 a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
@@ -355,24 +344,14 @@ mod tests {
         };
         assert!(close(&ours, &reference));
         let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
-        let (g1, g2) = (
-            loss(&ours).backward().unwrap(),
-            loss(&reference).backward().unwrap(),
-        );
+        let (g1, g2) = (loss(&ours).backward().unwrap(), loss(&reference).backward().unwrap());
         for v in [&x, &scale, &shift] {
-            assert!(
-                close(g1.get(v).unwrap(), g2.get(v).unwrap()),
-                "gradient of {:?}",
-                v.dims()
-            );
+            assert!(close(g1.get(v).unwrap(), g2.get(v).unwrap()), "gradient of {:?}", v.dims());
         }
     }
 
-
     fn values(n: usize, scale: f32, offset: f32) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 37 % 17) as f32 - 8.0) * scale + offset)
-            .collect()
+        (0..n).map(|i| ((i * 37 % 17) as f32 - 8.0) * scale + offset).collect()
     }
 
     fn close(a: &Tensor, b: &Tensor) -> bool {
@@ -399,12 +378,8 @@ mod tests {
         )
         .unwrap();
         let scale = Var::from_tensor(
-            &Tensor::from_vec(
-                values(members * units, 0.05, 1.0),
-                (members, units),
-                &device,
-            )
-            .unwrap(),
+            &Tensor::from_vec(values(members * units, 0.05, 1.0), (members, units), &device)
+                .unwrap(),
         )
         .unwrap();
         let shift = Var::from_tensor(
@@ -412,10 +387,7 @@ mod tests {
                 .unwrap(),
         )
         .unwrap();
-        let op = DropoutLayerNorm {
-            dropped: vec![1, 9, 10, 30, 47],
-            keep_scale: 1.0 / 0.9,
-        };
+        let op = DropoutLayerNorm { dropped: vec![1, 9, 10, 30, 47], keep_scale: 1.0 / 0.9 };
         let mut mask = vec![op.keep_scale; members * batch * units];
         for &i in &op.dropped {
             mask[i] = 0.0;
@@ -444,16 +416,11 @@ mod tests {
                 .relu()
                 .unwrap()
         };
-        let ours = h
-            .as_tensor()
-            .apply_op3(scale.as_tensor(), shift.as_tensor(), op)
-            .unwrap();
+        let ours = h.as_tensor().apply_op3(scale.as_tensor(), shift.as_tensor(), op).unwrap();
         assert!(close(&ours, &reference));
         let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
-        let (ours_grads, reference_grads) = (
-            loss(ours).backward().unwrap(),
-            loss(reference).backward().unwrap(),
-        );
+        let (ours_grads, reference_grads) =
+            (loss(ours).backward().unwrap(), loss(reference).backward().unwrap());
         for v in [&h, &scale, &shift] {
             assert!(
                 close(ours_grads.get(v).unwrap(), reference_grads.get(v).unwrap()),
@@ -473,8 +440,6 @@ mod tests {
         assert!((rate - 0.01).abs() < 0.0005, "dropped {rate}");
         assert!(mask.dropped.windows(2).all(|w| w[0] < w[1]));
         assert!(*mask.dropped.last().unwrap() < len);
-        assert!(DropoutLayerNorm::sample(len, 0.0, &mut rng)
-            .dropped
-            .is_empty());
+        assert!(DropoutLayerNorm::sample(len, 0.0, &mut rng).dropped.is_empty());
     }
 }
