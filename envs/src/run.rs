@@ -3,10 +3,10 @@
 //! bounds, the schedule of periodic events, the loss guard, evaluation episodes and test mode. Plain
 //! functions and types: the algorithm's `main` calls them and keeps its own loop.
 //!
-//! The config contract: an algorithm's `Config` is a clap `Parser` that flattens [`crate::EnvArgs`] and
-//! [`crate::logging::RunArgs`] and has the fields `mode` ([`Mode`]), `seed`, `threads`, `save_model`,
-//! `load_model` and `resume`; its hyperparameters are a flattened `clap::Args` struct (what a saved model
-//! carries). [`parse_config`] works on those names.
+//! The config contract: an algorithm's `Config` is a clap `Parser` that flattens [`RunnerArgs`],
+//! [`crate::EnvArgs`] and [`crate::logging::RunArgs`], and its hyperparameters, a `clap::Args` struct (what
+//! a saved model carries) with RL-X's names. [`parse_config`] and [`Training::open`] read the flags they
+//! need from the flattened config by those names.
 
 use crate::checkpoint::{
     Checkpointed, Counters, Latest, ModelInfo, NoExtras, Restored, TrainingState,
@@ -34,6 +34,37 @@ pub enum Mode {
     Test,
     /// Print the merged configuration and exit.
     ShowConfig,
+}
+
+/// The flags every algorithm crate has, RL-X's runner's (`#[command(flatten)]` and `#[serde(flatten)]` them
+/// into the config).
+#[derive(clap::Args, Clone, Debug, Serialize, Deserialize)]
+pub struct RunnerArgs {
+    /// What to do: train, test a loaded model, or print the merged configuration.
+    #[arg(long, value_enum, default_value_t = Mode::Train)]
+    pub mode: Mode,
+    /// Seed of everything random: env copy i gets seed + i, the networks' init, exploration and the
+    /// sampling of minibatches.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
+    /// (`--save-model false` to save nothing).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub save_model: bool,
+    /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
+    #[arg(long)]
+    pub load_model: Option<PathBuf>,
+    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
+    /// Adam moments, step counters and random state, and what else the algorithm saves (normalisation
+    /// statistics; the replay buffer, with `--save-replay-buffer`).
+    #[arg(long, conflicts_with = "load_model")]
+    pub resume: Option<PathBuf>,
+    /// Deterministic episodes that `--mode test` runs.
+    #[arg(long, default_value_t = 10)]
+    pub nr_test_episodes: u64,
+    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: u64,
 }
 
 /// Runs `main`'s body and turns an error into `error: <chain>` on stderr and exit status 1.

@@ -28,7 +28,7 @@ fn main() {
 
 fn run() -> Result<()> {
     let config: Config = run::parse_config::<Config, Hyperparameters>(ALGORITHM)?;
-    match config.mode {
+    match config.runner.mode {
         Mode::ShowConfig => run::show_config(&config),
         Mode::Train => train(&config),
         Mode::Test => test(&config),
@@ -37,11 +37,15 @@ fn run() -> Result<()> {
 
 fn train(config: &Config) -> Result<()> {
     let hp = &config.hp;
-    let mut env =
-        OffPolicyEnv::new(&config.env, config.seed, ALGORITHM, (hp.buffer_size, hp.batch_size))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut env = OffPolicyEnv::new(
+        &config.env,
+        config.runner.seed,
+        ALGORITHM,
+        (hp.buffer_size, hp.batch_size),
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.runner.seed);
     let mut agent = make_agent(config, &env.spec, &mut rng)?;
-    let resumed = env.resume(config.resume.as_deref(), &mut agent, &mut rng)?;
+    let resumed = env.resume(config.runner.resume.as_deref(), &mut agent, &mut rng)?;
     let mut training = Training::open(ALGORITHM, config, hp, &env.spec, resumed.as_ref())?;
     let mut batch = Batch::default();
     env.reset()?;
@@ -93,7 +97,7 @@ fn make_agent(config: &Config, spec: &envs::EnvSpec, rng: &mut ChaCha8Rng) -> Re
         spec.action_space.flat_dim(),
         rng,
     )?;
-    if let Some(dir) = &config.load_model {
+    if let Some(dir) = &config.runner.load_model {
         checkpoint::load_model::<Hyperparameters, NoExtras>(dir, ALGORITHM, spec, &agent)?;
     }
     Ok(agent)
@@ -105,12 +109,12 @@ fn test(config: &Config) -> Result<()> {
     let spec = env.spec().clone();
     envs::require_vector_observations(&spec, ALGORITHM)?;
     let bounds = ActionBounds::of(&spec, ALGORITHM)?;
-    let agent = make_agent(config, &spec, &mut ChaCha8Rng::seed_from_u64(config.seed))?;
+    let agent = make_agent(config, &spec, &mut ChaCha8Rng::seed_from_u64(config.runner.seed))?;
     let policy = bounds.policy(|obs| agent.act_deterministic(obs));
     run::print_test_returns(&run::evaluate(
         env.as_mut(),
-        config.nr_test_episodes,
-        config.seed,
+        config.runner.nr_test_episodes,
+        config.runner.seed,
         policy,
     )?);
     Ok(())

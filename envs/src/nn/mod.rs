@@ -31,7 +31,7 @@ pub use linear::{Activation, FusedLinear, Linear, Mlp};
 pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};
 pub use policies::{
     ActingSample, Evaluation, PolicyHead, SquashedGaussianPolicy, SquashedSample, StochasticPolicy,
-    Temperature, TemperatureStep, ValueCritic,
+    TargetEntropy, Temperature, TemperatureStep, ValueCritic,
 };
 
 use candle_core::{CpuStorage, Device, Layout, Storage, Tensor};

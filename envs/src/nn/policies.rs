@@ -112,6 +112,45 @@ impl SquashedGaussianPolicy {
     }
 }
 
+/// The entropy SAC's temperature steers towards: `auto` (-|A|, as SAC's authors tune it) or a fixed value.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum TargetEntropy {
+    Auto,
+    Value(f64),
+}
+
+impl std::str::FromStr for TargetEntropy {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "auto" => Ok(TargetEntropy::Auto),
+            number => number
+                .parse()
+                .map(TargetEntropy::Value)
+                .map_err(|_| format!("expected `auto` or a number, got `{number}`")),
+        }
+    }
+}
+
+impl std::fmt::Display for TargetEntropy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TargetEntropy::Auto => f.write_str("auto"),
+            TargetEntropy::Value(v) => write!(f, "{v}"),
+        }
+    }
+}
+
+impl TargetEntropy {
+    /// The target for `action_dim` action dimensions.
+    pub fn resolve(self, action_dim: usize) -> f64 {
+        match self {
+            TargetEntropy::Auto => -(action_dim as f64),
+            TargetEntropy::Value(v) => v,
+        }
+    }
+}
+
 /// SAC's learned temperature alpha (the entropy coefficient, section 5 of "Soft Actor-Critic Algorithms and
 /// Applications"), tuned so the policy's entropy tracks `target_entropy`.
 pub struct Temperature {
