@@ -4,46 +4,45 @@
 //! RL-X implements it.
 
 use crate::config::Hyperparameters;
-use crate::networks::{batch, CriticEnsemble, Policy};
-use crate::optimizer::{polyak_update, Adam};
-use crate::replay_buffer::Batch;
-use anyhow::Result;
-use candle_core::{Device, Tensor, Var, D};
-use rand::Rng;
+use crate::networks::{CriticEnsemble, Policy};
+use anyhow::{bail, Result};
+use candle_core::{Tensor, Var, D};
+use envs::checkpoint::{numbered, Checkpointed};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, CriticSteps, Temperature};
+use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 
-/// Scalars of one update, for logging.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct UpdateMetrics {
-    pub q_loss: f64,
-    pub policy_loss: f64,
-    pub entropy_loss: f64,
-    /// -log pi of the policy's actions: the entropy estimate the temperature steers.
-    pub entropy: f64,
-    pub alpha: f64,
-    pub q_value: f64,
-    pub policy_grad_norm: f64,
-    pub critic_grad_norm: f64,
-    pub entropy_grad_norm: f64,
-}
+/// What one update round logs, under RL-X's names.
+pub type Metrics = [(&'static str, f64); 9];
 
 pub struct Agent {
     pub policy: Policy,
     pub critics: CriticEnsemble,
     pub target_critics: CriticEnsemble,
-    /// log(alpha), the temperature's logarithm (learned; alpha = exp(log_alpha) stays positive).
-    pub log_alpha: Var,
+    pub temperature: Temperature,
     pub policy_optimizer: Adam,
     pub critic_optimizer: Adam,
-    pub alpha_optimizer: Adam,
-    pub target_entropy: f64,
     gamma: f64,
     tau: f64,
     /// Target values averaged: all heads of all target nets, less the dropped highest ones.
     kept_q_values: usize,
+    obs_dim: usize,
     action_dim: usize,
-    device: Device,
+}
+
+/// AQE's target: y = r + gamma (1 - terminated) (mean of the lowest `kept` of the pooled target values
+/// Q'(s', a') - alpha log pi(a'|s')), from `pooled` (batch, nets x heads): dropping the highest values
+/// curbs overestimation. Outside the graph.
+pub fn truncated_mean_target(
+    pooled: &Tensor,
+    kept: usize,
+    (rewards, not_terminated): (&Tensor, &Tensor),
+    (next_log_prob, alpha): (&Tensor, f64),
+    gamma: f64,
+) -> Result<Tensor> {
+    let next_q = pooled.sort_last_dim(true)?.0.narrow(D::Minus1, 0, kept)?.mean(D::Minus1)?;
+    let soft_next_value = (next_q - (next_log_prob * alpha)?)?;
+    Ok((rewards + (not_terminated * soft_next_value)?.affine(gamma, 0.0)?)?.detach())
 }
 
 impl Agent {
@@ -53,162 +52,140 @@ impl Agent {
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
-        let device = Device::Cpu;
         let hidden = hp.nr_hidden_units as usize;
-        let policy = Policy::new(
-            obs_dim,
-            action_dim,
-            hidden,
-            (hp.log_std_min, hp.log_std_max),
-            rng,
-            &device,
-        )?;
-        let nets = hp.ensemble_size as usize;
-        let heads = hp.nr_heads_per_net as usize;
+        let policy =
+            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let (nets, heads) = (hp.ensemble_size as usize, hp.nr_heads_per_net as usize);
         let pooled = nets * heads;
         if hp.nr_dropped_q_values as usize >= pooled {
-            anyhow::bail!(
-                "--nr-dropped-q-values ({}) must leave at least one of the {pooled} target values \
-                 (--ensemble-size {nets} x --nr-heads-per-net {heads})",
+            bail!(
+                "--nr-dropped-q-values ({}) must leave at least one of the {pooled} target values (--ensemble-size {nets} x --nr-heads-per-net {heads})",
                 hp.nr_dropped_q_values
             );
         }
-        let critics =
-            CriticEnsemble::new((nets, heads), obs_dim, action_dim, hidden, rng, &device)?;
-        let target_critics = critics.duplicate()?;
-        // alpha starts at 1, as in RL-X.
-        let log_alpha = Var::from_tensor(&Tensor::zeros(1, candle_core::DType::F32, &device)?)?;
+        let critics = CriticEnsemble::new((nets, heads), (obs_dim, action_dim, hidden), rng)?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),
-            alpha_optimizer: Adam::new(vec![log_alpha.clone()], hp.learning_rate),
+            temperature: Temperature::new(hp.target_entropy.resolve(action_dim), hp.learning_rate)?,
+            target_critics: critics.duplicate()?,
             policy,
             critics,
-            target_critics,
-            log_alpha,
-            target_entropy: hp.target_entropy.resolve(action_dim),
             gamma: hp.gamma,
             tau: hp.tau,
             kept_q_values: pooled - hp.nr_dropped_q_values as usize,
+            obs_dim,
             action_dim,
-            device,
         })
-    }
-
-    /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
-    fn noise(&self, rows: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> =
-            (0..rows * self.action_dim).map(|_| rng.sample(StandardNormal)).collect();
-        Ok(Tensor::from_vec(values, (rows, self.action_dim), &self.device)?)
-    }
-
-    /// Exploration: actions in [-1, 1] sampled from the policy for each of `obs`'s rows.
-    pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
-        let obs = batch(obs, obs_dim, &self.device)?;
-        let noise = self.noise(obs.dim(0)?, rng)?;
-        Ok(self.policy.sample(&obs, &noise)?.action.flatten_all()?.to_vec1()?)
-    }
-
-    /// Evaluation: the deterministic action tanh(mean) for each row.
-    pub fn act_deterministic(&self, obs: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
-        let obs = batch(obs, obs_dim, &self.device)?;
-        Ok(self.policy.deterministic(&obs)?.flatten_all()?.to_vec1()?)
-    }
-
-    fn alpha(&self) -> Result<f64> {
-        Ok(self.log_alpha.as_tensor().exp()?.squeeze(0)?.to_scalar::<f32>()? as f64)
-    }
-
-    pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        for optimizer in
-            [&mut self.policy_optimizer, &mut self.critic_optimizer, &mut self.alpha_optimizer]
-        {
-            optimizer.learning_rate = learning_rate;
-        }
     }
 
     /// One update round: a critic step (then a target update) on each of `batches`, then one policy and
     /// temperature step on the first batch.
-    pub fn update(
-        &mut self,
-        batches: &[Batch],
-        obs_dim: usize,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<UpdateMetrics> {
-        let d = self.device.clone();
-        let alpha = self.alpha()?;
-        let (mut q_loss_sum, mut critic_grad_norm_sum, mut q_value) = (0.0, 0.0, 0.0);
+    pub fn update(&mut self, batches: &[Batch], rng: &mut ChaCha8Rng) -> Result<Metrics> {
+        let alpha = self.temperature.alpha()?;
+        let mut critic_steps = CriticSteps::default();
         for data in batches {
-            let obs = batch(&data.observations, obs_dim, &d)?;
-            let next_obs = batch(&data.next_observations, obs_dim, &d)?;
-            let actions = batch(&data.actions, self.action_dim, &d)?;
-            let rewards = Tensor::from_slice(&data.rewards, data.rewards.len(), &d)?;
+            let obs = batch(&data.observations, self.obs_dim)?;
+            let next_obs = batch(&data.next_observations, self.obs_dim)?;
+            let actions = batch(&data.actions, self.action_dim)?;
+            let rewards = Tensor::from_slice(&data.rewards, data.rewards.len(), obs.device())?;
+            // 1 - terminated: truncated transitions still bootstrap.
             let not_terminated =
-                Tensor::from_slice(&data.terminations, data.terminations.len(), &d)?
+                Tensor::from_slice(&data.terminations, data.terminations.len(), obs.device())?
                     .affine(-1.0, 1.0)?;
 
-            // Target: y = r + gamma (1 - terminated) (mean of the lowest `kept_q_values` of all target
-            // heads' Q'(s', a') - alpha log pi(a'|s')): dropping the highest values curbs overestimation.
-            let next = self.policy.sample(&next_obs, &self.noise(obs.dim(0)?, rng)?)?;
+            let next = self.policy.sample_fresh(&next_obs, rng)?;
             let next_action = next.action.detach();
-            let next_q = self
+            let pooled = self
                 .target_critics
-                .forward_frozen(&next_obs, &next_action)? // (nets, batch, heads)
+                .q(&next_obs, &next_action, true)? // (nets, batch, heads)
                 .transpose(0, 1)? // (batch, nets, heads)
                 .flatten_from(1)?
-                .contiguous()?
-                .sort_last_dim(true)?
-                .0
-                .narrow(D::Minus1, 0, self.kept_q_values)?
-                .mean(D::Minus1)?;
-            let soft_next_value = (next_q - (next.log_prob.detach() * alpha)?)?;
-            let target_q =
-                (rewards + (not_terminated * soft_next_value)?.affine(self.gamma, 0.0)?)?.detach();
+                .contiguous()?;
+            let next_log_prob = next.log_prob.detach();
+            let terminal = (&rewards, &not_terminated);
+            let target_q = truncated_mean_target(
+                &pooled,
+                self.kept_q_values,
+                terminal,
+                (&next_log_prob, alpha),
+                self.gamma,
+            )?;
 
             // Critic loss: the mean over every head of every net of its squared error against the shared
             // target.
-            let q = self.critics.forward(&obs, &actions)?; // (nets, batch, heads)
+            let q = self.critics.q(&obs, &actions, false)?; // (nets, batch, heads)
             let critic_loss = q.broadcast_sub(&target_q.unsqueeze(1)?)?.sqr()?.mean_all()?;
-            let grads = critic_loss.backward()?;
-            q_loss_sum += f64::from(critic_loss.to_scalar::<f32>()?);
-            q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
-            critic_grad_norm_sum += self.critic_optimizer.step(&[grads])?;
-            self.update_targets()?;
+            let grad_norm = self.critic_optimizer.minimize(&critic_loss)?;
+            critic_steps.add(&critic_loss, &q, grad_norm)?;
+            polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)?;
         }
-        let steps = batches.len() as f64;
 
         // Policy loss on the first batch: E[alpha log pi(a|s) - Q(s, a)], Q the mean of every head of every
         // net, with the critics' weights frozen.
-        let data = &batches[0];
-        let obs = batch(&data.observations, obs_dim, &d)?;
-        let sample = self.policy.sample(&obs, &self.noise(obs.dim(0)?, rng)?)?;
-        let q_all = self.critics.forward_frozen(&obs, &sample.action)?;
-        let q_pi = q_all.mean(2)?.mean(0)?;
+        let obs = batch(&batches[0].observations, self.obs_dim)?;
+        let sample = self.policy.sample_fresh(&obs, rng)?;
+        let q_pi = self.critics.q(&obs, &sample.action, true)?.mean(2)?.mean(0)?;
         let policy_loss = ((&sample.log_prob * alpha)? - &q_pi)?.mean_all()?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
-        // Temperature loss: alpha (-log pi - target entropy), raising alpha while entropy is below target.
-        let log_prob = sample.log_prob.detach();
-        let entropy_gap = log_prob.neg()?.affine(1.0, -self.target_entropy)?;
-        let entropy_loss =
-            self.log_alpha.as_tensor().exp()?.broadcast_mul(&entropy_gap)?.mean_all()?;
-        let entropy_grad_norm = self.alpha_optimizer.minimize(&entropy_loss)?;
-
-        Ok(UpdateMetrics {
-            q_loss: q_loss_sum / steps,
-            policy_loss: policy_loss.to_scalar::<f32>()? as f64,
-            entropy_loss: entropy_loss.to_scalar::<f32>()? as f64,
-            entropy: -(log_prob.mean_all()?.to_scalar::<f32>()? as f64),
-            alpha,
-            q_value: q_value / steps,
-            policy_grad_norm,
-            critic_grad_norm: critic_grad_norm_sum / steps,
-            entropy_grad_norm,
-        })
+        let entropy = self.temperature.update(&sample.log_prob)?;
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        Ok(sac_metrics(critic_steps.means(), policy, alpha, &entropy))
     }
 
-    /// Polyak averaging: target <- (1 - tau) target + tau critic.
-    fn update_targets(&mut self) -> Result<()> {
-        polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)
+    pub fn set_learning_rate(&mut self, learning_rate: f64) {
+        self.optimizers().into_iter().for_each(|(_, o)| o.learning_rate = learning_rate);
+    }
+
+    /// Exploration: actions in [-1, 1] sampled from the policy for each row of `observations`.
+    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
+        self.policy.act(observations, self.obs_dim, rng)
+    }
+
+    /// Evaluation: the deterministic action tanh(mean).
+    pub fn act_deterministic(&self, observations: &[f32]) -> Result<Vec<f32>> {
+        self.policy.act_deterministic(observations, self.obs_dim)
+    }
+}
+
+/// Checkpoint names: `policy.i`, `critics.0`, `targets.0`, `log_alpha`.
+impl Checkpointed for Agent {
+    fn variables(&self) -> Vec<(String, Var)> {
+        let mut vars = numbered("policy", self.policy.vars());
+        vars.extend(numbered("critics", self.critics.vars()));
+        vars.extend(numbered("targets", self.target_critics.vars()));
+        vars.push(("log_alpha".into(), self.temperature.log_alpha.clone()));
+        vars
+    }
+
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            ("policy_optimizer", &mut self.policy_optimizer),
+            ("critic_optimizer", &mut self.critic_optimizer),
+            ("alpha_optimizer", &mut self.temperature.optimizer),
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Pooled target values [9, 1, 4, 2, 8, 3] with the two highest dropped: the mean of 1 2 3 4 is 2.5;
+    /// y = r + gamma (1 - d) (2.5 - alpha log pi).
+    #[test]
+    fn the_truncated_mean_target_by_hand() {
+        let device = Device::Cpu;
+        let pooled = Tensor::new(&[[9.0f32, 1.0, 4.0, 2.0, 8.0, 3.0]], &device).unwrap();
+        let (rewards, not_terminated) =
+            (Tensor::new(&[1.0f32], &device).unwrap(), Tensor::new(&[1.0f32], &device).unwrap());
+        let log_prob = Tensor::new(&[1.0f32], &device).unwrap();
+        let y =
+            truncated_mean_target(&pooled, 4, (&rewards, &not_terminated), (&log_prob, 0.5), 0.5)
+                .unwrap();
+        // 1 + 0.5 (2.5 - 0.5) = 2
+        assert_eq!(y.to_vec1::<f32>().unwrap(), [2.0]);
     }
 }

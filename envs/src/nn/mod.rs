@@ -30,8 +30,8 @@ pub use ensemble::{Ensemble, EnsembleLinear, EnsembleMlp};
 pub use linear::{Activation, FusedLinear, Linear, Mlp};
 pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};
 pub use policies::{
-    ActingSample, Evaluation, PolicyHead, SquashedGaussianPolicy, SquashedSample, StochasticPolicy,
-    TargetEntropy, Temperature, TemperatureStep, ValueCritic,
+    sac_metrics, ActingSample, CriticSteps, Evaluation, PolicyHead, SquashedGaussianPolicy,
+    SquashedSample, StochasticPolicy, TargetEntropy, Temperature, TemperatureStep, ValueCritic,
 };
 
 use candle_core::{CpuStorage, Device, Layout, Storage, Tensor};

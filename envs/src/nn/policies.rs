@@ -202,6 +202,55 @@ impl Temperature {
     }
 }
 
+/// What one update of a SAC-family algorithm logs, under RL-X's names: the critic's loss, mean Q value and
+/// gradient norm (means over the round's critic steps where there are several), the policy's loss and
+/// gradient norm, alpha before the step, and the temperature step.
+pub fn sac_metrics(
+    (q_loss, q_value, critic_grad_norm): (f64, f64, f64),
+    (policy_loss, policy_grad_norm): (f64, f64),
+    alpha: f64,
+    entropy: &TemperatureStep,
+) -> [(&'static str, f64); 9] {
+    [
+        ("loss/q_loss", q_loss),
+        ("loss/policy_loss", policy_loss),
+        ("loss/entropy_loss", entropy.loss),
+        ("entropy/entropy", entropy.entropy),
+        ("entropy/alpha", alpha),
+        ("q_value/q_value", q_value),
+        ("gradients/policy_grad_norm", policy_grad_norm),
+        ("gradients/critic_grad_norm", critic_grad_norm),
+        ("gradients/entropy_grad_norm", entropy.grad_norm),
+    ]
+}
+
+/// The sums over an update round's critic steps (REDQ, DroQ and AQE take several per policy step), for
+/// their means in [`sac_metrics`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CriticSteps {
+    q_loss: f64,
+    q_value: f64,
+    grad_norm: f64,
+    steps: u64,
+}
+
+impl CriticSteps {
+    /// Adds one critic step's loss, mean Q value and gradient norm.
+    pub fn add(&mut self, q_loss: &Tensor, q: &Tensor, grad_norm: f64) -> candle_core::Result<()> {
+        self.q_loss += f64::from(q_loss.to_scalar::<f32>()?);
+        self.q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
+        self.grad_norm += grad_norm;
+        self.steps += 1;
+        Ok(())
+    }
+
+    /// The means (loss, Q value, gradient norm).
+    pub fn means(&self) -> (f64, f64, f64) {
+        let steps = self.steps.max(1) as f64;
+        (self.q_loss / steps, self.q_value / steps, self.grad_norm / steps)
+    }
+}
+
 /// The action distribution a [`StochasticPolicy`]'s network parameterises.
 pub enum PolicyHead {
     /// Diagonal Gaussian with a state-independent, learned log standard deviation.
