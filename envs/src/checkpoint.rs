@@ -71,7 +71,7 @@ impl<H, X> ModelInfo<H, X> {
             algorithm: algorithm.into(),
             env_id: spec.id.clone(),
             obs_dim: spec.observation_space.flat_dim(),
-            action_dim: spec.action_space.flat_dim(),
+            action_dim: policy_outputs(spec),
             global_step,
             hyperparameters,
             extras,
@@ -99,6 +99,15 @@ impl<H, X> ModelInfo<H, X> {
     }
 }
 
+/// The action dimensions a model is saved with: the action vector's, or the number of discrete actions
+/// (a categorical policy's outputs).
+fn policy_outputs(spec: &crate::EnvSpec) -> usize {
+    match spec.action_space {
+        crate::Space::Discrete { n } => n,
+        _ => spec.action_space.flat_dim(),
+    }
+}
+
 /// Reads a model folder's [`ModelInfo`], refusing one saved by another algorithm and saying what to pass
 /// when `dir` is a run folder rather than a model folder.
 pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(
@@ -117,7 +126,7 @@ pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(
         );
     }
     match value.get("algorithm").and_then(|a| a.as_str()) {
-        Some(saved) if saved != algorithm => {
+        Some(saved) if saved != algorithm && !algorithm.is_empty() => {
             bail!(
                 "{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)",
                 dir.display()
@@ -146,8 +155,7 @@ pub fn load_model<H: DeserializeOwned, X: DeserializeOwned>(
 ) -> Result<ModelInfo<H, X>> {
     let vars = agent.variables();
     let info: ModelInfo<H, X> = read_info(dir, algorithm)?;
-    let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
-    info.check_fits(dir, &spec.id, obs_dim, action_dim)?;
+    info.check_fits(dir, &spec.id, spec.observation_space.flat_dim(), policy_outputs(spec))?;
     load_weights(dir, &vars)?;
     crate::logging::log_line(&format!(
         "loaded model {} (trained on {} for {} steps)",

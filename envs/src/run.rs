@@ -13,7 +13,9 @@ use crate::checkpoint::{
 };
 use crate::logging::{log_line, Logger, RunArgs};
 use crate::nn::Adam;
+use crate::normalization::{ObservationNormalizer, RewardNormalizer};
 use crate::replay_buffer::ReplayBuffer;
+use crate::rollout_buffer::RolloutBuffer;
 use crate::{Env, EnvArgs, EnvSpec, Space, VecEnv, VecStep};
 use anyhow::{bail, Context, Result};
 use clap::parser::ValueSource;
@@ -215,6 +217,64 @@ impl ActionBounds {
         for (i, (a, o)) in actions.iter().zip(out.iter_mut()).enumerate() {
             let (lo, hi) = (self.low[i % dim], self.high[i % dim]);
             *o = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+        }
+    }
+}
+
+/// How policy outputs become env actions, for algorithms that handle both kinds (PPO, ESPO).
+#[derive(Clone, Debug)]
+pub enum ActionSpace {
+    /// Gaussian samples are clipped to [-1, 1] and rescaled to [low, high] (RL-X's action clipping and
+    /// rescaling); the rollout keeps the unclipped sample.
+    Continuous(ActionBounds),
+    /// The action is an index in 0..n.
+    Discrete { n: usize },
+}
+
+impl ActionSpace {
+    pub fn of(spec: &EnvSpec, algorithm: &str) -> Result<ActionSpace> {
+        match &spec.action_space {
+            Space::Discrete { n } => Ok(ActionSpace::Discrete { n: *n }),
+            _ => Ok(ActionSpace::Continuous(ActionBounds::of(spec, algorithm)?)),
+        }
+    }
+
+    pub fn is_discrete(&self) -> bool {
+        matches!(self, ActionSpace::Discrete { .. })
+    }
+
+    /// Outputs of the policy network per row (means or logits).
+    pub fn policy_outputs(&self) -> usize {
+        match self {
+            ActionSpace::Continuous(bounds) => bounds.low.len(),
+            ActionSpace::Discrete { n } => *n,
+        }
+    }
+
+    /// Values the env takes (and a rollout stores) per action.
+    pub fn width(&self) -> usize {
+        match self {
+            ActionSpace::Continuous(bounds) => bounds.low.len(),
+            ActionSpace::Discrete { .. } => 1,
+        }
+    }
+
+    /// Env actions for policy actions (rows of [`ActionSpace::width`] values).
+    pub fn to_env(&self, actions: &[f32], out: &mut [f32]) {
+        match self {
+            ActionSpace::Continuous(bounds) => bounds.rescale(actions, out),
+            ActionSpace::Discrete { .. } => out.copy_from_slice(actions),
+        }
+    }
+
+    /// An [`evaluate`] policy: `act`'s actions for an observation, as env actions.
+    pub fn policy<'a>(
+        &'a self,
+        mut act: impl FnMut(&[f32]) -> Result<Vec<f32>> + 'a,
+    ) -> impl FnMut(&[f32], &mut [f32]) -> Result<()> + 'a {
+        move |observation, action| {
+            self.to_env(&act(observation)?, action);
+            Ok(())
         }
     }
 }
@@ -515,20 +575,28 @@ impl Training {
         Ok(())
     }
 
-    /// The end of the run: `done` and the run folder, or the env's failure and how to resume.
+    /// The end of the run: `done`, the mean return of the last 10 episodes and the run folder, or the env's
+    /// failure and how to resume.
     pub fn finish(self) -> Result<()> {
         let (steps, updates, run_dir) =
             (self.counters.global_step, self.counters.nr_updates, self.logger.run_dir());
-        match self.env_failure {
-            Some(error) => Err(stopped_by_env(error, steps, run_dir, self.save_model)),
-            None => {
-                log_line(&format!(
-                    "done: {steps} steps, {updates} updates; run folder {}",
-                    run_dir.display()
-                ));
-                Ok(())
-            }
+        if let Some(error) = self.env_failure {
+            return Err(stopped_by_env(error, steps, run_dir, self.save_model));
         }
+        let last_10 = self
+            .logger
+            .mean_of_last_returns(10)
+            .map_or("no episode ended".into(), |r| format!("{r:.2}"));
+        log_line(&format!(
+            "done: {steps} steps, {updates} updates; mean return of the last 10 episodes: {last_10}; run folder {}",
+            run_dir.display()
+        ));
+        Ok(())
+    }
+
+    /// Whether models are saved (`--save-model`).
+    pub fn saves_models(&self) -> bool {
+        self.save_model
     }
 }
 
@@ -622,6 +690,170 @@ pub fn evaluation_env(
     match evaluation_frequency > 0 {
         true => Ok(Some(env.make_one(nr_envs)?)),
         false => Ok(None),
+    }
+}
+
+/// What an on-policy model keeps besides its weights (in its config.json).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct OnPolicyModel {
+    /// A categorical policy (else a Gaussian one).
+    pub discrete: bool,
+    /// With `--normalize-observations`: the statistics the policy's inputs were normalised with.
+    pub observation_normalizer: Option<ObservationNormalizer>,
+}
+
+/// What an on-policy checkpoint keeps besides the counters every run has (in its training state).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct OnPolicyState {
+    pub nr_iterations: u64,
+    /// With `--normalize-rewards`: the running return statistics.
+    pub reward_normalizer: Option<RewardNormalizer>,
+}
+
+/// One vector step of an on-policy rollout, as the policy and the critic chose it.
+pub struct OnPolicyStep<'a> {
+    /// Raw Gaussian samples or action indices, one row per copy.
+    pub actions: &'a [f32],
+    pub log_probs: &'a [f32],
+    pub values: &'a [f32],
+}
+
+/// The env side of an on-policy loop: the vector env with its spec and action space, the observations
+/// the policy acts on (normalised with `--normalize-observations`), and the running statistics.
+pub struct OnPolicyEnv {
+    pub vec_env: VecEnv,
+    pub spec: EnvSpec,
+    pub action_space: ActionSpace,
+    /// The copies' current observations as the networks see them, one row each.
+    pub observations: Vec<f32>,
+    pub observation_normalizer: Option<ObservationNormalizer>,
+    pub reward_normalizer: Option<RewardNormalizer>,
+    env_actions: Vec<f32>,
+    rewards: Vec<f32>,
+    /// The copies truncated in the last step and their true final observations, for the bootstrap.
+    truncated_rows: Vec<usize>,
+    final_observations: Vec<f32>,
+    seed: u64,
+}
+
+impl OnPolicyEnv {
+    /// `--nr-envs` copies of `--env`, with the running statistics `normalize` = (observations, rewards,
+    /// gamma) asks for.
+    pub fn new(
+        env: &EnvArgs,
+        seed: u64,
+        algorithm: &str,
+        normalize: (bool, bool, f64),
+    ) -> Result<OnPolicyEnv> {
+        let vec_env = env.make_vec(seed)?;
+        let spec = vec_env.spec().clone();
+        let action_space = ActionSpace::of(&spec, algorithm)?;
+        let (obs_dim, nr_envs) = (spec.observation_space.flat_dim(), vec_env.nr_envs());
+        if normalize.0 && matches!(spec.observation_space, Space::Image { .. }) {
+            bail!("env `{}` has image observations: the CNN scales pixels by 1/255 itself, drop --normalize-observations", spec.id);
+        }
+        Ok(OnPolicyEnv {
+            observations: vec![0.0; nr_envs * obs_dim],
+            observation_normalizer: normalize.0.then(|| ObservationNormalizer::new(obs_dim)),
+            reward_normalizer: normalize.1.then(|| RewardNormalizer::new(nr_envs, normalize.2)),
+            env_actions: vec![0.0; nr_envs * action_space.width()],
+            rewards: vec![0.0; nr_envs],
+            truncated_rows: Vec::new(),
+            final_observations: Vec::new(),
+            vec_env,
+            spec,
+            action_space,
+            seed,
+        })
+    }
+
+    /// `--resume RUN_DIR` (see [`crate::checkpoint::resume`]): the agent, `rng` and the running statistics as
+    /// the run's latest checkpoint left them; `None` without `--resume`.
+    pub fn resume(
+        &mut self,
+        run_dir: Option<&Path>,
+        agent: &mut impl Checkpointed,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Option<Restored<OnPolicyState>>> {
+        let resuming = (rng, &mut self.vec_env, self.seed);
+        let restored: Option<Restored<OnPolicyState>> =
+            crate::checkpoint::resume(run_dir, agent, None, resuming)?;
+        if let (Some(restored), Some(run_dir)) = (&restored, run_dir) {
+            let info: ModelInfo<Value, OnPolicyModel> =
+                crate::checkpoint::read_info(&run_dir.join("models/latest"), "")?;
+            self.observation_normalizer = info.extras.observation_normalizer;
+            self.reward_normalizer.clone_from(&restored.state.extras.reward_normalizer);
+        }
+        Ok(restored)
+    }
+
+    /// Resets every copy (after a resume reseeded them) for the first observations.
+    pub fn reset(&mut self) -> Result<()> {
+        self.observations.copy_from_slice(self.vec_env.reset()?);
+        if let Some(normalizer) = &mut self.observation_normalizer {
+            normalizer.stats.update(&self.observations);
+            normalizer.normalize(&mut self.observations);
+        }
+        Ok(())
+    }
+
+    /// What a model saved now keeps besides its weights.
+    pub fn model_extras(&self) -> OnPolicyModel {
+        OnPolicyModel {
+            discrete: self.action_space.is_discrete(),
+            observation_normalizer: self.observation_normalizer.clone(),
+        }
+    }
+
+    /// Stores `chosen` in the rollout, steps every copy with it, stores the outcome (rewards normalised
+    /// with `--normalize-rewards`) and records the step begun at `started` in `training`. A truncated
+    /// episode bootstraps from `values` of its true final observation. Returns `false` when the env failed
+    /// (recorded in `training`: end the loop).
+    pub fn step(
+        &mut self,
+        chosen: OnPolicyStep,
+        (buffer, training): (&mut RolloutBuffer, &mut Training),
+        values: impl FnOnce(&[f32]) -> Result<Vec<f32>>,
+        started: Instant,
+    ) -> Result<bool> {
+        buffer.push_inputs(&self.observations, chosen.actions, chosen.log_probs, chosen.values);
+        self.action_space.to_env(chosen.actions, &mut self.env_actions);
+        let step = match self.vec_env.step(&self.env_actions) {
+            Ok(step) => step,
+            Err(error) => {
+                training.record_env_failure(error);
+                return Ok(false);
+            }
+        };
+        self.rewards.copy_from_slice(&step.rewards);
+        if let Some(normalizer) = &mut self.reward_normalizer {
+            normalizer.normalize(&mut self.rewards, |i| step.terminated[i] || step.truncated[i]);
+        }
+        let (t, nr_envs, obs_dim) =
+            (buffer.len, self.rewards.len(), self.spec.observation_space.flat_dim());
+        buffer.push_outcome(&self.rewards, &step.terminated, &step.truncated);
+        self.truncated_rows.clear();
+        self.final_observations.clear();
+        for i in (0..nr_envs).filter(|&i| step.truncated[i] && !step.terminated[i]) {
+            self.truncated_rows.push(i);
+            self.final_observations
+                .extend_from_slice(&step.next_observations[i * obs_dim..(i + 1) * obs_dim]);
+        }
+        if !self.truncated_rows.is_empty() {
+            if let Some(normalizer) = &self.observation_normalizer {
+                normalizer.normalize(&mut self.final_observations);
+            }
+            for (&i, value) in self.truncated_rows.iter().zip(values(&self.final_observations)?) {
+                buffer.truncation_values[t * nr_envs + i] = value;
+            }
+        }
+        training.record_step(step, started);
+        self.observations.copy_from_slice(&step.observations);
+        if let Some(normalizer) = &mut self.observation_normalizer {
+            normalizer.stats.update(&self.observations);
+            normalizer.normalize(&mut self.observations);
+        }
+        Ok(true)
     }
 }
 
