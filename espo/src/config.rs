@@ -95,3 +95,11 @@ pub struct Hyperparameters {
     #[arg(long, default_value_t = 10)]
     pub evaluation_episodes: u64,
 }
+
+/// How the stopping rule summarises a minibatch's |ratio - 1|.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeltaCalcOperator {
+    Mean,
+    Median,
+}
