@@ -1,10 +1,10 @@
 //! Every flag of `mpo`: the hyperparameters (RL-X's names and defaults), the environment and the run.
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use envs::logging::RunArgs;
+use envs::run::RunnerArgs;
 use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
 #[command(
@@ -12,9 +12,9 @@ use std::path::PathBuf;
     about = "Maximum a Posteriori Policy Optimisation (Abdolmaleki et al. 2018) with RL-X's (Acme's) defaults"
 )]
 pub struct Config {
-    /// What to do: train, test a loaded model, or print the merged configuration.
-    #[arg(long, value_enum, default_value_t = Mode::Train)]
-    pub mode: Mode,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub runner: RunnerArgs,
     #[command(flatten)]
     #[serde(flatten)]
     pub env: EnvArgs,
@@ -24,40 +24,12 @@ pub struct Config {
     #[command(flatten)]
     #[serde(flatten)]
     pub hp: Hyperparameters,
-    /// Seed of everything random: env copy i gets seed + i, the networks' init, exploration and sampling.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Save `models/best` (best mean return of the last 100 episodes) and `models/latest` in the run folder
-    /// (`--save-model false` to save nothing).
-    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
-    pub save_model: bool,
     /// Write `models/latest` every this many env steps (and at the end), with `--save-model`.
     #[arg(long, default_value_t = 50_000)]
     pub save_latest_frequency: u64,
-    /// A saved model folder (e.g. runs/p/e/r/models/best) to test or to train from.
-    #[arg(long)]
-    pub load_model: Option<PathBuf>,
-    /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
-    /// Adam moments, step counters and random state (and the replay buffer, if it was saved).
-    #[arg(long, conflicts_with = "load_model")]
-    pub resume: Option<PathBuf>,
     /// Also save the replay buffer with `models/latest`, so `--resume` continues with the same data.
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub save_replay_buffer: bool,
-    /// Deterministic episodes that `--mode test` runs.
-    #[arg(long, default_value_t = 10)]
-    pub nr_test_episodes: u64,
-    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
-    pub threads: u64,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Mode {
-    Train,
-    Test,
-    ShowConfig,
 }
 
 /// The algorithm's hyperparameters: what a saved model carries and `--load-model` reapplies.

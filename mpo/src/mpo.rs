@@ -4,16 +4,14 @@
 //! decoupled KL bounds on its mean and its standard deviation, and Lagrange multipliers (the dual variables)
 //! that enforce the bounds.
 
-use crate::activations::Exp;
 use crate::config::Hyperparameters;
-use crate::networks::{batch, copy_vars, log_softmax, softplus, Critic, Policy};
-use crate::optimizer::Adam;
-use crate::replay_buffer::Batch;
+use crate::networks::{log_softmax, softplus, Critic, Policy};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
-use rand::Rng;
+use envs::checkpoint::{numbered, Checkpointed};
+use envs::nn::{batch, copy_vars, standard_normal, Adam, Exp};
+use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 
 /// Scalars of one update, for logging (RL-X's names in `main`).
 #[derive(Clone, Copy, Debug, Default)]
@@ -39,6 +37,31 @@ pub struct UpdateMetrics {
 
 /// The dual variables before their softplus: the E-step's temperature, the penalty's temperature and the
 /// M-step's KL multipliers (one per action dimension for the mean and for the standard deviation).
+impl UpdateMetrics {
+    /// The metrics under RL-X's names.
+    pub fn named(&self) -> [(&'static str, f64); 17] {
+        [
+            ("loss/critic_loss", self.critic_loss),
+            ("loss/actor_loss", self.actor_loss),
+            ("loss/dual_loss", self.dual_loss),
+            ("loss/loss_eta", self.loss_eta),
+            ("loss/loss_alpha", self.loss_alpha),
+            ("q/current_q_mean", self.current_q_mean),
+            ("dual/eta", self.eta),
+            ("dual/penalty_temperature", self.penalty_temperature),
+            ("dual/alpha_mean", self.alpha_mean),
+            ("dual/alpha_std", self.alpha_std),
+            ("kl/mean_kl_mean", self.mean_kl_mean),
+            ("kl/mean_kl_std", self.mean_kl_std),
+            ("policy/std_min_mean", self.std_min_mean),
+            ("policy/std_max_mean", self.std_max_mean),
+            ("gradients/policy_grad_norm", self.policy_grad_norm),
+            ("gradients/critic_grad_norm", self.critic_grad_norm),
+            ("gradients/dual_variables_grad_norm", self.dual_grad_norm),
+        ]
+    }
+}
+
 pub struct Duals {
     pub log_eta: Var,
     pub log_penalty_temperature: Var,
@@ -142,9 +165,12 @@ impl Agent {
             .map(|i| (hp.v_min + (hp.v_max - hp.v_min) * i as f64 / (atoms - 1) as f64) as f32)
             .collect();
         Ok(Agent {
-            policy_optimizer: Adam::new(policy.vars(), hp.agent_learning_rate),
-            critic_optimizer: Adam::new(critic.vars(), hp.agent_learning_rate),
-            dual_optimizer: Adam::new(duals.vars(), hp.dual_learning_rate),
+            policy_optimizer: Adam::new(policy.vars(), hp.agent_learning_rate)
+                .with_max_grad_norm(hp.max_grad_norm),
+            critic_optimizer: Adam::new(critic.vars(), hp.agent_learning_rate)
+                .with_max_grad_norm(hp.max_grad_norm),
+            dual_optimizer: Adam::new(duals.vars(), hp.dual_learning_rate)
+                .with_max_grad_norm(hp.max_grad_norm),
             target_policy: policy.duplicate()?,
             acting_policy: policy.duplicate()?,
             target_critic: critic.duplicate()?,
@@ -161,14 +187,12 @@ impl Agent {
 
     /// Standard normal noise of the given shape, from the run's seeded generator.
     fn noise(&self, shape: (usize, usize, usize), rng: &mut ChaCha8Rng) -> Result<Tensor> {
-        let values: Vec<f32> =
-            (0..shape.0 * shape.1 * shape.2).map(|_| rng.sample(StandardNormal)).collect();
-        Ok(Tensor::from_vec(values, shape, &self.device)?)
+        Ok(standard_normal(shape.0 * shape.1, shape.2, rng)?.reshape(shape)?)
     }
 
     /// Exploration: one sample of the acting policy per row of (normalised) `obs`, unclipped.
     pub fn act(&self, obs: &[f32], obs_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
-        let obs = batch(obs, obs_dim, &self.device)?;
+        let obs = batch(obs, obs_dim)?;
         let (mean, std) = self.acting_policy.forward(&obs)?;
         let noise = self.noise((1, obs.dim(0)?, self.action_dim), rng)?.squeeze(0)?;
         Ok((mean + (std * noise)?)?.flatten_all()?.to_vec1()?)
@@ -176,12 +200,8 @@ impl Agent {
 
     /// Evaluation: the acting policy's mean.
     pub fn act_deterministic(&self, obs: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
-        let obs = batch(obs, obs_dim, &self.device)?;
+        let obs = batch(obs, obs_dim)?;
         Ok(self.acting_policy.forward(&obs)?.0.flatten_all()?.to_vec1()?)
-    }
-
-    pub fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hp
     }
 
     pub fn set_learning_rates(&mut self, agent: f64, dual: f64) {
@@ -268,15 +288,15 @@ impl Agent {
     /// One update on `data` (observations already normalised): critic, policy and dual variables.
     pub fn update(
         &mut self,
-        data: &Batch,
+        (data, discounts): (&Batch, &[f32]),
         obs_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<UpdateMetrics> {
         let d = self.device.clone();
         let samples = self.hp.action_sampling_number as usize;
-        let obs = batch(&data.observations, obs_dim, &d)?;
-        let next_obs = batch(&data.next_observations, obs_dim, &d)?;
-        let actions = batch(&data.actions, self.action_dim, &d)?;
+        let obs = batch(&data.observations, obs_dim)?;
+        let next_obs = batch(&data.next_observations, obs_dim)?;
+        let actions = batch(&data.actions, self.action_dim)?;
         let rows = obs.dim(0)?;
 
         // Critic: cross-entropy from the online critic's distribution at (s, a) to the target one, the
@@ -292,7 +312,7 @@ impl Agent {
             .flatten_all()?
             .to_vec1()?;
         let target = Tensor::from_vec(
-            self.project(&next_probabilities, &data.rewards, &data.discounts),
+            self.project(&next_probabilities, &data.rewards, discounts),
             (rows, self.support.len()),
             &d,
         )?;
@@ -305,8 +325,7 @@ impl Agent {
             .sum(D::Minus1)?
             .mean_all()?
             .to_scalar::<f32>()?;
-        let critic_grad_norm =
-            self.critic_optimizer.minimize(&critic_loss, self.hp.max_grad_norm)?;
+        let critic_grad_norm = self.critic_optimizer.minimize(&critic_loss)?;
 
         // E-step on s and s': weights of target-policy samples by exp(Q / eta), plus Acme's out-of-bound
         // penalty, whose own temperature weights samples by how far they leave [-1, 1].
@@ -353,9 +372,8 @@ impl Agent {
                 .sum_all()?)?;
         let actor_loss = ((loss_policy_mean + loss_policy_std)? + loss_kl)?;
         let dual_loss = ((&loss_eta + loss_penalty)? + &loss_alpha)?;
-        let policy_grad_norm =
-            self.policy_optimizer.minimize(&actor_loss, self.hp.max_grad_norm)?;
-        let dual_grad_norm = self.dual_optimizer.minimize(&dual_loss, self.hp.max_grad_norm)?;
+        let policy_grad_norm = self.policy_optimizer.minimize(&actor_loss)?;
+        let dual_grad_norm = self.dual_optimizer.minimize(&dual_loss)?;
         self.clamp_duals()?;
 
         let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
@@ -401,6 +419,28 @@ impl Agent {
     pub fn update_targets(&self) -> Result<()> {
         copy_vars(&self.target_policy.vars(), &self.policy.vars())?;
         copy_vars(&self.target_critic.vars(), &self.critic.vars())
+    }
+}
+
+/// Checkpoint names: `policy.i`, `critic.i`, `target_policy.i`, `target_critic.i`, `acting_policy.i`,
+/// `duals.i`.
+impl Checkpointed for Agent {
+    fn variables(&self) -> Vec<(String, Var)> {
+        let mut vars = numbered("policy", self.policy.vars());
+        vars.extend(numbered("critic", self.critic.vars()));
+        vars.extend(numbered("target_policy", self.target_policy.vars()));
+        vars.extend(numbered("target_critic", self.target_critic.vars()));
+        vars.extend(numbered("acting_policy", self.acting_policy.vars()));
+        vars.extend(numbered("duals", self.duals.vars()));
+        vars
+    }
+
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            ("policy_optimizer", &mut self.policy_optimizer),
+            ("critic_optimizer", &mut self.critic_optimizer),
+            ("dual_optimizer", &mut self.dual_optimizer),
+        ]
     }
 }
 

@@ -1,140 +1,70 @@
-//! n-step transitions: collected per env copy as episodes unfold, then kept in a fixed-size ring of flat
-//! `f32` arrays, sampled uniformly with replacement.
+//! MPO's replay: n-step transitions, collected per env copy as episodes unfold, in the shared uniform
+//! replay ring of `envs` with each transition's bootstrap discount kept beside it.
 
-use rand::Rng;
+use envs::replay_buffer::{Batch, ReplayBuffer};
 use rand_chacha::ChaCha8Rng;
 
-pub struct ReplayBuffer {
-    capacity: usize,
-    obs_dim: usize,
-    action_dim: usize,
-    observations: Vec<f32>,
-    /// The true next observation of each transition (the final one where an episode ended).
-    next_observations: Vec<f32>,
-    /// Actions in the policy's [-1, 1] space, before rescaling to the env's bounds.
-    actions: Vec<f32>,
-    rewards: Vec<f32>,
-    /// gamma^k for a transition of k rewards that bootstraps, 0 where the episode terminated within it.
-    discounts: Vec<f32>,
-    len: usize,
-    next: usize,
-}
-
-/// One field of all stored transitions, `width` values per transition.
-pub struct SavedArray<'a> {
-    pub name: &'static str,
-    pub values: &'a [f32],
-    pub width: usize,
-}
-
-/// A sampled batch, reusing its buffers between samples.
-#[derive(Default)]
-pub struct Batch {
-    pub observations: Vec<f32>,
-    pub next_observations: Vec<f32>,
-    pub actions: Vec<f32>,
-    /// The discounted reward sum of each n-step transition.
-    pub rewards: Vec<f32>,
+/// The replay ring of n-step transitions (s_t, a_t, discounted reward sum, s_t+k) and, beside it, each
+/// one's discount: gamma^k where s_t+k's value is bootstrapped, 0 where the episode terminated.
+pub struct NStepReplayBuffer {
+    pub ring: ReplayBuffer,
+    /// Indexed like the ring's rows.
     pub discounts: Vec<f32>,
 }
 
-impl ReplayBuffer {
-    pub fn new(capacity: usize, obs_dim: usize, action_dim: usize) -> ReplayBuffer {
-        ReplayBuffer {
-            capacity,
-            obs_dim,
-            action_dim,
-            observations: vec![0.0; capacity * obs_dim],
-            next_observations: vec![0.0; capacity * obs_dim],
-            actions: vec![0.0; capacity * action_dim],
-            rewards: vec![0.0; capacity],
+impl NStepReplayBuffer {
+    pub fn new(capacity: usize, obs_dim: usize, action_dim: usize) -> NStepReplayBuffer {
+        NStepReplayBuffer {
+            ring: ReplayBuffer::new(capacity, obs_dim, action_dim),
             discounts: vec![0.0; capacity],
-            len: 0,
-            next: 0,
         }
     }
 
-    /// Stores one transition, overwriting the oldest once full.
+    pub fn len(&self) -> usize {
+        self.ring.len()
+    }
+
+    /// Stores one n-step transition (its termination is a discount of 0).
     pub fn push(
         &mut self,
         obs: &[f32],
         action: &[f32],
-        reward: f32,
+        reward_sum: f32,
         next_obs: &[f32],
         discount: f32,
     ) {
-        let i = self.next;
-        let (o, a) = (self.obs_dim, self.action_dim);
-        self.observations[i * o..(i + 1) * o].copy_from_slice(obs);
-        self.next_observations[i * o..(i + 1) * o].copy_from_slice(next_obs);
-        self.actions[i * a..(i + 1) * a].copy_from_slice(action);
-        self.rewards[i] = reward;
-        self.discounts[i] = discount;
-        self.next = (self.next + 1) % self.capacity;
-        self.len = (self.len + 1).min(self.capacity);
+        self.discounts[self.ring.write_position()] = discount;
+        self.ring.push(obs, action, reward_sum, next_obs, discount == 0.0);
     }
 
-    pub fn len(&self) -> usize {
-        self.len
+    /// Fills `batch` and `discounts` with `size` transitions drawn uniformly (with replacement).
+    pub fn sample(
+        &self,
+        size: usize,
+        rng: &mut ChaCha8Rng,
+        (batch, discounts): (&mut Batch, &mut Vec<f32>),
+    ) {
+        self.ring.sample(size, rng, batch);
+        discounts.clear();
+        discounts.extend(batch.indices.iter().map(|&i| self.discounts[i]));
     }
 
-    /// The stored transitions as named (rows, width) arrays, for checkpoints.
-    pub fn to_arrays(&self) -> Vec<SavedArray<'_>> {
-        let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
-        let array = |name, values, width| SavedArray { name, values, width };
-        vec![
-            array("observations", &self.observations[..n * o], o),
-            array("next_observations", &self.next_observations[..n * o], o),
-            array("actions", &self.actions[..n * a], a),
-            array("rewards", &self.rewards[..n], 1),
-            array("discounts", &self.discounts[..n], 1),
-        ]
+    /// The discounts of the stored transitions (what a checkpoint saves beside the ring).
+    pub fn stored_discounts(&self) -> &[f32] {
+        &self.discounts[..self.ring.len()]
     }
 
-    /// Where the next transition will be written.
-    pub fn write_position(&self) -> usize {
-        self.next
-    }
-
-    /// Refills the buffer from [`Self::to_arrays`]'s output.
-    pub fn restore(&mut self, arrays: &[(&str, Vec<f32>)], next: usize) -> anyhow::Result<()> {
-        let mut len = None;
-        for (name, values) in arrays {
-            let (target, width) = match *name {
-                "observations" => (&mut self.observations, self.obs_dim),
-                "next_observations" => (&mut self.next_observations, self.obs_dim),
-                "actions" => (&mut self.actions, self.action_dim),
-                "rewards" => (&mut self.rewards, 1),
-                "discounts" => (&mut self.discounts, 1),
-                other => anyhow::bail!("unknown replay buffer array `{other}`"),
-            };
-            let n = values.len() / width.max(1);
-            if n > self.capacity || *len.get_or_insert(n) != n {
-                anyhow::bail!("saved replay buffer does not fit --buffer-size {}", self.capacity);
-            }
-            target[..values.len()].copy_from_slice(values);
+    /// Restores the discounts a checkpoint saved beside the ring's rows.
+    pub fn restore_discounts(&mut self, saved: &[f32]) -> anyhow::Result<()> {
+        if saved.len() != self.ring.len() {
+            anyhow::bail!(
+                "the saved replay buffer has {} discounts for {} transitions",
+                saved.len(),
+                self.ring.len()
+            );
         }
-        self.len = len.unwrap_or(0);
-        self.next = next % self.capacity;
+        self.discounts[..saved.len()].copy_from_slice(saved);
         Ok(())
-    }
-
-    /// Fills `batch` with `size` transitions drawn uniformly (with replacement).
-    pub fn sample(&self, size: usize, rng: &mut ChaCha8Rng, batch: &mut Batch) {
-        let (o, a) = (self.obs_dim, self.action_dim);
-        batch.observations.clear();
-        batch.next_observations.clear();
-        batch.actions.clear();
-        batch.rewards.clear();
-        batch.discounts.clear();
-        for _ in 0..size {
-            let i = rng.random_range(0..self.len);
-            batch.observations.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
-            batch.next_observations.extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
-            batch.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
-            batch.rewards.push(self.rewards[i]);
-            batch.discounts.push(self.discounts[i]);
-        }
     }
 }
 
@@ -167,7 +97,7 @@ impl NStepCollector {
     /// the oldest pending one once n steps are pending, all of them when the episode ends.
     pub fn push(
         &mut self,
-        buffer: &mut ReplayBuffer,
+        buffer: &mut NStepReplayBuffer,
         (obs, action, reward): (&[f32], &[f32], f32),
         next_obs: &[f32],
         terminated: bool,
@@ -212,15 +142,15 @@ mod tests {
 
     #[test]
     fn ring_overwrites_the_oldest_and_samples_only_stored_transitions() {
-        let mut buffer = ReplayBuffer::new(3, 1, 1);
+        let mut buffer = NStepReplayBuffer::new(3, 1, 1);
         for t in 0..5 {
             let value = t as f32;
             buffer.push(&[value], &[value], value, &[value + 0.5], if t == 4 { 0.0 } else { 0.99 });
         }
         assert_eq!(buffer.len(), 3);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let mut batch = Batch::default();
-        buffer.sample(200, &mut rng, &mut batch);
+        let (mut batch, mut discounts) = (Batch::default(), Vec::new());
+        buffer.sample(200, &mut rng, (&mut batch, &mut discounts));
         // Transitions 0 and 1 were overwritten by 3 and 4.
         assert!(batch.rewards.iter().all(|&r| (2.0..=4.0).contains(&r)));
         assert!(batch.rewards.contains(&2.0) && batch.rewards.contains(&4.0));
@@ -230,7 +160,8 @@ mod tests {
                 r + 0.5,
                 "fields of one transition stay together"
             );
-            assert_eq!(batch.discounts[i], if r == 4.0 { 0.0 } else { 0.99 });
+            assert_eq!(discounts[i], if r == 4.0 { 0.0 } else { 0.99 });
+            assert_eq!(batch.terminations[i], if r == 4.0 { 1.0 } else { 0.0 });
         }
     }
 
@@ -238,7 +169,7 @@ mod tests {
     /// for termination.
     #[test]
     fn n_step_transitions_sum_discounted_rewards_and_flush_at_episode_ends() {
-        let mut buffer = ReplayBuffer::new(100, 1, 1);
+        let mut buffer = NStepReplayBuffer::new(100, 1, 1);
         let mut collector = NStepCollector::new(3, 0.5, 1);
         // Episode 1: rewards 1, 2, 4, 8, truncated after the fourth step.
         for (t, r) in [1.0, 2.0, 4.0, 8.0].into_iter().enumerate() {
@@ -247,11 +178,11 @@ mod tests {
         }
         // Episode 2: one step that terminates.
         collector.push(&mut buffer, (&[10.0], &[0.0], 16.0), &[11.0], true, true);
-        let arrays = buffer.to_arrays();
+        let arrays = buffer.ring.to_arrays();
         let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_vec();
         assert_eq!(get("observations"), [0.0, 1.0, 2.0, 3.0, 10.0]);
         assert_eq!(get("rewards"), [1.0 + 1.0 + 1.0, 2.0 + 2.0 + 2.0, 4.0 + 4.0, 8.0, 16.0]);
         assert_eq!(get("next_observations"), [3.0, 4.0, 4.0, 4.0, 11.0]);
-        assert_eq!(get("discounts"), [0.125, 0.125, 0.25, 0.5, 0.0]);
+        assert_eq!(buffer.stored_discounts(), [0.125, 0.125, 0.25, 0.5, 0.0]);
     }
 }
