@@ -278,6 +278,9 @@ impl<X> TrainingState<X> {
     }
 }
 
+/// Columns an algorithm keeps beside the replay buffer's rows: (name, values, values per row).
+pub type ReplayColumns<'a> = Vec<(&'a str, &'a [f32], usize)>;
+
 /// Everything a latest checkpoint holds, borrowed from the training loop.
 pub struct Latest<'a, I, X> {
     pub vars: &'a [(String, Var)],
@@ -289,7 +292,7 @@ pub struct Latest<'a, I, X> {
     /// The replay buffer, with `--save-replay-buffer`.
     pub replay_buffer: Option<&'a ReplayBuffer>,
     /// Columns an algorithm keeps beside the replay buffer's rows (name, values, width), saved with it.
-    pub replay_columns: Vec<(&'a str, &'a [f32], usize)>,
+    pub replay_columns: ReplayColumns<'a>,
     pub extras: X,
 }
 

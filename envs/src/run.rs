@@ -9,7 +9,7 @@
 //! need from the flattened config by those names.
 
 use crate::checkpoint::{
-    Checkpointed, Counters, Latest, ModelInfo, NoExtras, Restored, TrainingState,
+    Checkpointed, Counters, Latest, ModelInfo, NoExtras, ReplayColumns, Restored, TrainingState,
 };
 use crate::logging::{log_line, Logger, RunArgs};
 use crate::nn::Adam;
@@ -532,7 +532,7 @@ impl Training {
         &self,
         agent: &mut impl Checkpointed,
         rng: &ChaCha8Rng,
-        (buffer, replay_columns): (Option<&ReplayBuffer>, Vec<(&str, &[f32], usize)>),
+        (buffer, replay_columns): (Option<&ReplayBuffer>, ReplayColumns),
         (model_extras, state_extras): (impl Serialize, impl Serialize),
     ) -> Result<()> {
         if !self.save_model {
