@@ -67,6 +67,15 @@ impl ObservationNormalizer {
     }
 }
 
+/// `observation` normalised with `normalizer`'s statistics, or as it is without one.
+pub fn normalized(normalizer: Option<&ObservationNormalizer>, observation: &[f32]) -> Vec<f32> {
+    let mut observation = observation.to_vec();
+    if let Some(normalizer) = normalizer {
+        normalizer.normalize(&mut observation);
+    }
+    observation
+}
+
 /// Rewards divided by the running standard deviation of each env copy's discounted return, clipped.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct RewardNormalizer {

@@ -711,11 +711,12 @@ pub struct OnPolicyState {
 }
 
 /// One vector step of an on-policy rollout, as the policy and the critic chose it.
-pub struct OnPolicyStep<'a> {
-    /// Raw Gaussian samples or action indices, one row per copy.
-    pub actions: &'a [f32],
-    pub log_probs: &'a [f32],
-    pub values: &'a [f32],
+pub struct OnPolicyActions {
+    /// Raw Gaussian samples (before clipping to the action space) or action indices, one row per copy.
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    /// The critic's values of the observations acted on.
+    pub values: Vec<f32>,
 }
 
 /// The env side of an on-policy loop: the vector env with its spec and action space, the observations
@@ -805,19 +806,71 @@ impl OnPolicyEnv {
         }
     }
 
-    /// Stores `chosen` in the rollout, steps every copy with it, stores the outcome (rewards normalised
+    /// What `models/latest` keeps besides the weights: the model's extras and the training state's.
+    pub fn latest_extras(&self, nr_iterations: u64) -> (OnPolicyModel, OnPolicyState) {
+        (
+            self.model_extras(),
+            OnPolicyState { nr_iterations, reward_normalizer: self.reward_normalizer.clone() },
+        )
+    }
+
+    /// A rollout of `nr_steps` vector steps of these copies.
+    pub fn rollout_buffer(&self, nr_steps: u64) -> RolloutBuffer {
+        let obs_dim = self.spec.observation_space.flat_dim();
+        RolloutBuffer::new(
+            nr_steps as usize,
+            self.vec_env.nr_envs(),
+            obs_dim,
+            self.action_space.width(),
+        )
+    }
+
+    /// Fills `buffer` with a rollout: each vector step, `act` chooses for every copy's observation (one
+    /// batched forward pass), the copies step, and the transitions are stored (rewards normalised with
+    /// `--normalize-rewards`; a truncated episode bootstraps from `values` of its true final observation).
+    /// Returns `false` when the env failed (recorded in `training`; the rollout is incomplete: end the
+    /// loop).
+    pub fn collect(
+        &mut self,
+        (buffer, training): (&mut RolloutBuffer, &mut Training),
+        mut act: impl FnMut(&[f32]) -> Result<OnPolicyActions>,
+        mut values: impl FnMut(&[f32]) -> Result<Vec<f32>>,
+    ) -> Result<bool> {
+        buffer.clear();
+        while !buffer.is_full() {
+            let (started, chosen) = (Instant::now(), act(&self.observations)?);
+            if !self.step(chosen, (&mut *buffer, &mut *training), &mut values, started)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
+    /// An [`evaluate`] policy: `act`'s actions for an observation normalised with the run's statistics
+    /// (not updated by evaluation), as env actions.
+    pub fn policy<'a>(
+        &'a self,
+        act: impl Fn(&[f32]) -> Result<Vec<f32>> + 'a,
+    ) -> impl FnMut(&[f32], &mut [f32]) -> Result<()> + 'a {
+        let normalizer = self.observation_normalizer.as_ref();
+        self.action_space.policy(move |observation| {
+            act(&crate::normalization::normalized(normalizer, observation))
+        })
+    }
+
+    /// One vector step of [`OnPolicyEnv::collect`]: stores `chosen` in the rollout, steps every copy with it, stores the outcome (rewards normalised
     /// with `--normalize-rewards`) and records the step begun at `started` in `training`. A truncated
     /// episode bootstraps from `values` of its true final observation. Returns `false` when the env failed
     /// (recorded in `training`: end the loop).
-    pub fn step(
+    fn step(
         &mut self,
-        chosen: OnPolicyStep,
+        chosen: OnPolicyActions,
         (buffer, training): (&mut RolloutBuffer, &mut Training),
-        values: impl FnOnce(&[f32]) -> Result<Vec<f32>>,
+        values: &mut impl FnMut(&[f32]) -> Result<Vec<f32>>,
         started: Instant,
     ) -> Result<bool> {
-        buffer.push_inputs(&self.observations, chosen.actions, chosen.log_probs, chosen.values);
-        self.action_space.to_env(chosen.actions, &mut self.env_actions);
+        buffer.push_inputs(&self.observations, &chosen.actions, &chosen.log_probs, &chosen.values);
+        self.action_space.to_env(&chosen.actions, &mut self.env_actions);
         let step = match self.vec_env.step(&self.env_actions) {
             Ok(step) => step,
             Err(error) => {

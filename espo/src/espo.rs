@@ -8,12 +8,14 @@ use anyhow::Result;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
 use envs::nn::{batch, Adam};
-use envs::rollout_buffer::{Minibatch, RolloutBuffer};
+use envs::rollout_buffer::{explained_variance, Minibatch, RolloutBuffer};
+use envs::run::OnPolicyActions;
 use rand_chacha::ChaCha8Rng;
 
 /// What one iteration's update logs, under RL-X's names: the last step's losses, KL, stopping statistic and
-/// gradient norms (RL-X's choice), and the steps taken.
-pub type Metrics = [(&'static str, f64); 8];
+/// gradient norms (RL-X's choice), the steps taken, how well the critic explained the rollout's returns and
+/// (Gaussian policies) the mean standard deviation after the update.
+pub type Metrics = Vec<(&'static str, f64)>;
 
 pub struct Agent {
     pub policy: Policy,
@@ -21,14 +23,6 @@ pub struct Agent {
     pub policy_optimizer: Adam,
     pub critic_optimizer: Adam,
     obs_dim: usize,
-}
-
-/// Actions for one vector step, and what the rollout stores about them.
-pub struct Acting {
-    /// Raw Gaussian samples (before clipping), or action indices.
-    pub actions: Vec<f32>,
-    pub log_probs: Vec<f32>,
-    pub values: Vec<f32>,
 }
 
 /// The plain surrogate objective, as a loss: -mean(ratio A). No clipping: the early stop bounds the policy's
@@ -148,7 +142,7 @@ impl Agent {
                 break;
             }
         }
-        let metrics = [
+        let mut metrics = vec![
             ("loss/policy_gradient_loss", last[0]),
             ("loss/critic_loss", last[1]),
             ("loss/entropy_loss", last[2]),
@@ -157,7 +151,15 @@ impl Agent {
             ("optim/nr_epochs", steps as f64),
             ("gradients/policy_grad_norm", last[5]),
             ("gradients/critic_grad_norm", last[6]),
+            ("v_value/explained_variance", explained_variance(&buffer.values, &buffer.returns)),
         ];
+        let stds = self.policy.std_devs()?;
+        if !stds.is_empty() {
+            metrics.push((
+                "policy/std_dev",
+                stds.iter().map(|&s| f64::from(s)).sum::<f64>() / stds.len() as f64,
+            ));
+        }
         Ok((metrics, steps))
     }
 
@@ -167,10 +169,10 @@ impl Agent {
 
     /// Samples one action per row of `observations` (one forward pass for all copies), with its
     /// log-probability and the critic's value.
-    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<Acting> {
+    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
         let sample = self.policy.act(observations, self.obs_dim, rng)?;
         let values = self.values(observations)?;
-        Ok(Acting { actions: sample.actions, log_probs: sample.log_probs, values })
+        Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
     }
 
     /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.

@@ -9,8 +9,8 @@ mod ppo;
 use anyhow::{bail, Result};
 use config::{Config, Hyperparameters};
 use envs::checkpoint;
-use envs::rollout_buffer::{explained_variance, RolloutBuffer};
-use envs::run::{self, Mode, OnPolicyEnv, OnPolicyModel, OnPolicyState, OnPolicyStep, Training};
+use envs::normalization::normalized;
+use envs::run::{self, Mode, OnPolicyEnv, OnPolicyModel, Training};
 use envs::{EnvSpec, Space};
 use ppo::Agent;
 use rand::SeedableRng;
@@ -51,9 +51,7 @@ fn train(config: &Config) -> Result<()> {
     let resumed = env.resume(config.runner.resume.as_deref(), &mut agent, &mut rng)?;
     let mut nr_iterations = resumed.as_ref().map_or(0, |r| r.state.extras.nr_iterations);
     let mut training = Training::open(ALGORITHM, config, hp, &env.spec, resumed.as_ref())?;
-    let (obs_dim, width) = (env.spec.observation_space.flat_dim(), env.action_space.width());
-    let mut buffer =
-        RolloutBuffer::new(hp.nr_steps as usize, env.vec_env.nr_envs(), obs_dim, width);
+    let mut buffer = env.rollout_buffer(hp.nr_steps);
     env.reset()?;
     while training.running() {
         let iteration_start = training.global_step();
@@ -62,21 +60,10 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Acting: nr_steps vector steps, one batched forward pass over all copies per step.
-        buffer.clear();
-        while !buffer.is_full() {
-            let (started, acting) = (Instant::now(), agent.act(&env.observations, &mut rng)?);
-            let chosen = OnPolicyStep {
-                actions: &acting.actions,
-                log_probs: &acting.log_probs,
-                values: &acting.values,
-            };
-            if !env.step(chosen, (&mut buffer, &mut training), |obs| agent.values(obs), started)? {
-                // An env failure: the state of the last finished iteration is saved (this rollout is lost).
-                training.counters.global_step = iteration_start;
-                break;
-            }
-        }
-        if !buffer.is_full() {
+        let act = |obs: &[f32]| agent.act(obs, &mut rng);
+        if !env.collect((&mut buffer, &mut training), act, |obs| agent.values(obs))? {
+            // An env failure: the state of the last finished iteration is saved (this rollout is lost).
+            training.counters.global_step = iteration_start;
             break;
         }
         let started = Instant::now();
@@ -99,13 +86,11 @@ fn train(config: &Config) -> Result<()> {
             training.save_best(&agent, env.model_extras())?;
         }
         if training.latest_due() {
-            let state =
-                OnPolicyState { nr_iterations, reward_normalizer: env.reward_normalizer.clone() };
             training.save_latest_with(
                 &mut agent,
                 &rng,
                 (None, vec![]),
-                (env.model_extras(), state),
+                env.latest_extras(nr_iterations),
             )?;
         }
         if training.saves_models() {
@@ -113,38 +98,20 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluating and logging (once per iteration).
-        training.evaluate_if_due(
-            env.action_space.policy(|obs| agent.act_deterministic(&normalized(&env, obs))),
-        )?;
-        let stds = agent.policy.std_devs()?;
-        if !stds.is_empty() {
-            training.logger.add(
-                "policy/std_dev",
-                stds.iter().map(|&s| f64::from(s)).sum::<f64>() / stds.len() as f64,
-            );
-        }
-        let explained = explained_variance(&buffer.values, &buffer.returns);
+        training.evaluate_if_due(env.policy(|obs| agent.act_deterministic(obs)))?;
         let (updates, learning_rate) =
             (training.counters.nr_updates as f64, agent.policy_optimizer.learning_rate);
-        training.write_log(&[
-            ("v_value/explained_variance", explained),
-            ("steps/nr_updates", updates),
-            ("lr/learning_rate", learning_rate),
-        ])?;
+        training
+            .write_log(&[("steps/nr_updates", updates), ("lr/learning_rate", learning_rate)])?;
     }
     // The end of the run, or an env failure (a socket client's bad message, say): what was learned is kept.
-    let state = OnPolicyState { nr_iterations, reward_normalizer: env.reward_normalizer.clone() };
-    training.save_latest_with(&mut agent, &rng, (None, vec![]), (env.model_extras(), state))?;
+    training.save_latest_with(
+        &mut agent,
+        &rng,
+        (None, vec![]),
+        env.latest_extras(nr_iterations),
+    )?;
     training.finish()
-}
-
-/// An observation as the networks see it: normalised with the run's statistics, if any.
-fn normalized(env: &OnPolicyEnv, observation: &[f32]) -> Vec<f32> {
-    let mut observation = observation.to_vec();
-    if let Some(normalizer) = &env.observation_normalizer {
-        normalizer.normalize(&mut observation);
-    }
-    observation
 }
 
 /// Builds the agent, from `--load-model` if given (checking it fits the env), and the observation
@@ -197,19 +164,10 @@ fn test(config: &Config) -> Result<()> {
     let action_space = run::ActionSpace::of(&spec, ALGORITHM)?;
     let (agent, model) =
         make_agent(config, &spec, &mut ChaCha8Rng::seed_from_u64(config.runner.seed))?;
-    let normalize = |obs: &[f32]| {
-        let mut obs = obs.to_vec();
-        if let Some(normalizer) = &model.observation_normalizer {
-            normalizer.normalize(&mut obs);
-        }
-        agent.act_deterministic(&obs)
-    };
-    let returns = run::evaluate(
-        env.as_mut(),
-        config.runner.nr_test_episodes,
-        config.runner.seed,
-        action_space.policy(normalize),
-    )?;
+    let normalizer = model.observation_normalizer.as_ref();
+    let policy = action_space.policy(|obs| agent.act_deterministic(&normalized(normalizer, obs)));
+    let returns =
+        run::evaluate(env.as_mut(), config.runner.nr_test_episodes, config.runner.seed, policy)?;
     run::print_test_returns(&returns);
     Ok(())
 }

@@ -7,12 +7,14 @@ use anyhow::Result;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
 use envs::nn::{batch, Adam};
-use envs::rollout_buffer::{Minibatch, RolloutBuffer};
+use envs::rollout_buffer::{explained_variance, Minibatch, RolloutBuffer};
+use envs::run::OnPolicyActions;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-/// What one iteration's update logs, under RL-X's names: means over its minibatch steps.
-pub type Metrics = [(&'static str, f64); 7];
+/// What one iteration's update logs, under RL-X's names: means over its minibatch steps, how well the
+/// critic explained the rollout's returns and (Gaussian policies) the mean standard deviation after it.
+pub type Metrics = Vec<(&'static str, f64)>;
 
 pub struct Agent {
     pub policy: Policy,
@@ -20,14 +22,6 @@ pub struct Agent {
     pub policy_optimizer: Adam,
     pub critic_optimizer: Adam,
     obs_dim: usize,
-}
-
-/// Actions for one vector step, and what the rollout stores about them.
-pub struct Acting {
-    /// Raw Gaussian samples (before clipping), or action indices.
-    pub actions: Vec<f32>,
-    pub log_probs: Vec<f32>,
-    pub values: Vec<f32>,
 }
 
 /// The clipped surrogate objective, as a loss: -mean(min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)).
@@ -133,7 +127,7 @@ impl Agent {
             }
         }
         let mean = |i: usize| sums[i] / steps.max(1) as f64;
-        let metrics = [
+        let mut metrics = vec![
             ("loss/policy_gradient_loss", mean(0)),
             ("loss/critic_loss", mean(1)),
             ("loss/entropy_loss", mean(2)),
@@ -141,7 +135,15 @@ impl Agent {
             ("policy_ratio/clip_fraction", mean(4)),
             ("gradients/policy_grad_norm", mean(5)),
             ("gradients/critic_grad_norm", mean(6)),
+            ("v_value/explained_variance", explained_variance(&buffer.values, &buffer.returns)),
         ];
+        let stds = self.policy.std_devs()?;
+        if !stds.is_empty() {
+            metrics.push((
+                "policy/std_dev",
+                stds.iter().map(|&s| f64::from(s)).sum::<f64>() / stds.len() as f64,
+            ));
+        }
         Ok((metrics, steps))
     }
 
@@ -151,10 +153,10 @@ impl Agent {
 
     /// Samples one action per row of `observations` (one forward pass for all copies), with its
     /// log-probability and the critic's value.
-    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<Acting> {
+    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
         let sample = self.policy.act(observations, self.obs_dim, rng)?;
         let values = self.values(observations)?;
-        Ok(Acting { actions: sample.actions, log_probs: sample.log_probs, values })
+        Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
     }
 
     /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.
