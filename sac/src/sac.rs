@@ -7,7 +7,7 @@ use anyhow::Result;
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, Adam, Temperature, PARALLEL_MIN_UNITS};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, Temperature, PARALLEL_MIN_UNITS};
 use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
 
@@ -179,17 +179,13 @@ impl Agent {
         for (target, critic) in self.target_critics.iter().zip(&self.critics) {
             polyak_update(&target.vars(), &critic.vars(), self.tau)?;
         }
-        Ok([
-            ("loss/q_loss", q_loss.to_scalar::<f32>()? as f64),
-            ("loss/policy_loss", policy_loss.to_scalar::<f32>()? as f64),
-            ("loss/entropy_loss", entropy.loss),
-            ("entropy/entropy", entropy.entropy),
-            ("entropy/alpha", alpha),
-            ("q_value/q_value", q1.mean_all()?.to_scalar::<f32>()? as f64),
-            ("gradients/policy_grad_norm", policy_grad_norm),
-            ("gradients/critic_grad_norm", critic_grad_norm),
-            ("gradients/entropy_grad_norm", entropy.grad_norm),
-        ])
+        let critic = (
+            q_loss.to_scalar::<f32>()? as f64,
+            q1.mean_all()?.to_scalar::<f32>()? as f64,
+            critic_grad_norm,
+        );
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        Ok(sac_metrics(critic, policy, alpha, &entropy))
     }
 }
 

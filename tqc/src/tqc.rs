@@ -8,7 +8,7 @@ use crate::quantile_loss::QuantileHuberLoss;
 use anyhow::{bail, Result};
 use candle_core::{Tensor, Var, D};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, Adam, Temperature};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, Temperature};
 use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
 
@@ -172,17 +172,13 @@ impl Agent {
 
         let entropy = self.temperature.update(&sample.log_prob)?;
         polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)?;
-        Ok([
-            ("loss/q_loss", f64::from(critic_loss.to_scalar::<f32>()?)),
-            ("loss/policy_loss", policy_loss.to_scalar::<f32>()? as f64),
-            ("loss/entropy_loss", entropy.loss),
-            ("entropy/entropy", entropy.entropy),
-            ("entropy/alpha", alpha),
-            ("q_value/q_value", all_atoms.mean_all()?.to_scalar::<f32>()? as f64),
-            ("gradients/policy_grad_norm", policy_grad_norm),
-            ("gradients/critic_grad_norm", critic_grad_norm),
-            ("gradients/entropy_grad_norm", entropy.grad_norm),
-        ])
+        let critic = (
+            f64::from(critic_loss.to_scalar::<f32>()?),
+            all_atoms.mean_all()?.to_scalar::<f32>()? as f64,
+            critic_grad_norm,
+        );
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        Ok(sac_metrics(critic, policy, alpha, &entropy))
     }
 }
 
