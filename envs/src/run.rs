@@ -12,7 +12,7 @@ use crate::checkpoint::{
     Checkpointed, Counters, Latest, ModelInfo, NoExtras, ReplayColumns, Restored, TrainingState,
 };
 use crate::logging::{log_line, Logger, RunArgs};
-use crate::nn::Adam;
+use crate::nn::{Adam, OnPolicyActions};
 use crate::normalization::{ObservationNormalizer, RewardNormalizer};
 use crate::replay_buffer::ReplayBuffer;
 use crate::rollout_buffer::RolloutBuffer;
@@ -708,15 +708,6 @@ pub struct OnPolicyState {
     pub nr_iterations: u64,
     /// With `--normalize-rewards`: the running return statistics.
     pub reward_normalizer: Option<RewardNormalizer>,
-}
-
-/// One vector step of an on-policy rollout, as the policy and the critic chose it.
-pub struct OnPolicyActions {
-    /// Raw Gaussian samples (before clipping to the action space) or action indices, one row per copy.
-    pub actions: Vec<f32>,
-    pub log_probs: Vec<f32>,
-    /// The critic's values of the observations acted on.
-    pub values: Vec<f32>,
 }
 
 /// The env side of an on-policy loop: the vector env with its spec and action space, the observations

@@ -12,7 +12,7 @@ use envs::checkpoint;
 use envs::normalization::normalized;
 use envs::run::{self, Mode, OnPolicyEnv, OnPolicyModel, Training};
 use envs::EnvSpec;
-use espo::Agent;
+use networks::Agent;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
@@ -75,7 +75,7 @@ fn train(config: &Config) -> Result<()> {
 
         // Optimizing: minibatch steps until the policy has moved far enough (or max_epochs).
         let started = Instant::now();
-        let (metrics, updates) = agent.update(&buffer, hp, &mut rng)?;
+        let (metrics, updates) = espo::update(&mut agent, &buffer, hp, &mut rng)?;
         training.record_update(updates, &metrics, started)?;
         nr_iterations += 1;
 
@@ -123,7 +123,7 @@ fn make_agent(
     let action_space = run::ActionSpace::of(spec, ALGORITHM)?;
     envs::require_vector_observations(spec, ALGORITHM)?;
     let observations = (spec.observation_space.flat_dim(), None);
-    let agent = Agent::new(
+    let agent = espo::new_agent(
         &config.hp,
         observations,
         (action_space.policy_outputs(), action_space.is_discrete()),

@@ -12,7 +12,7 @@ use envs::checkpoint;
 use envs::normalization::normalized;
 use envs::run::{self, Mode, OnPolicyEnv, OnPolicyModel, Training};
 use envs::{EnvSpec, Space};
-use ppo::Agent;
+use networks::Agent;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
@@ -76,7 +76,7 @@ fn train(config: &Config) -> Result<()> {
 
         // Optimizing: nr_epochs over the rollout in minibatches.
         let started = Instant::now();
-        let (metrics, updates) = agent.update(&buffer, hp, &mut rng)?;
+        let (metrics, updates) = ppo::update(&mut agent, &buffer, hp, &mut rng)?;
         training.record_update(updates, &metrics, started)?;
         nr_iterations += 1;
 
@@ -127,7 +127,7 @@ fn make_agent(
         _ => None,
     };
     let observations = (spec.observation_space.flat_dim(), image);
-    let agent = Agent::new(
+    let agent = ppo::new_agent(
         &config.hp,
         observations,
         (action_space.policy_outputs(), action_space.is_discrete()),

@@ -1,7 +1,7 @@
 //! PPO's networks, RL-X's: a policy and a critic with nothing shared, each two tanh hidden layers with
-//! orthogonal weights (gain sqrt 2; output gains 0.01 for the policy, 1 for the critic) and zero biases, or
-//! for image observations the Nature-DQN CNN; a Gaussian policy's log standard deviation is a learned
-//! state-independent vector, a categorical policy's outputs are logits. They are ESPO's too, so they live
-//! in `envs::nn` ([`envs::nn::StochasticPolicy`], [`envs::nn::ValueCritic`]).
+//! orthogonal weights (gain sqrt 2; output gains 0.01 for the policy, 1 for the critic) and zero biases, or the Nature-DQN CNN for image observations;
+//! a Gaussian policy's log standard deviation is a learned state-independent vector, a categorical policy's
+//! outputs are logits. Each network has its own Adam behind global-norm clipping. They are ESPO's too, so
+//! the agent that holds them lives in `envs::nn` ([`envs::nn::ActorCritic`]).
 
-pub use envs::nn::{StochasticPolicy as Policy, ValueCritic as Critic};
+pub use envs::nn::ActorCritic as Agent;

@@ -1,28 +1,19 @@
-//! The PPO agent: sampling actions, and the clipped-surrogate update over a rollout (Schulman et al.
-//! 2017, "Proximal Policy Optimization Algorithms"), as RL-X does it.
+//! PPO's update: the clipped-surrogate and critic losses over a rollout's minibatches (Schulman et al.
+//! 2017, "Proximal Policy Optimization Algorithms"), as RL-X does it. Acting is the agent's own
+//! (`networks::Agent`).
 
 use crate::config::Hyperparameters;
-use crate::networks::{Critic, Policy};
+use crate::networks::Agent;
 use anyhow::Result;
-use candle_core::{Tensor, Var};
-use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, Adam};
+use candle_core::Tensor;
+use envs::nn::batch;
 use envs::rollout_buffer::{explained_variance, Minibatch, RolloutBuffer};
-use envs::run::OnPolicyActions;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
 /// What one iteration's update logs, under RL-X's names: means over its minibatch steps, how well the
 /// critic explained the rollout's returns and (Gaussian policies) the mean standard deviation after it.
 pub type Metrics = Vec<(&'static str, f64)>;
-
-pub struct Agent {
-    pub policy: Policy,
-    pub critic: Critic,
-    pub policy_optimizer: Adam,
-    pub critic_optimizer: Adam,
-    obs_dim: usize,
-}
 
 /// The clipped surrogate objective, as a loss: -mean(min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)).
 pub fn clipped_surrogate_loss(
@@ -49,140 +40,84 @@ pub fn ratio_diagnostics(ratios: &[f32], log_ratios: &[f32], clip_range: f32) ->
     (approx_kl, clip_fraction)
 }
 
-impl Agent {
-    /// `discrete`: a categorical policy over `action_dim` actions; otherwise a Gaussian. `image`: the
-    /// (channels, height, width) of image observations, which get the Nature CNN instead of the MLP.
-    pub fn new(
-        hp: &Hyperparameters,
-        (obs_dim, image): (usize, Option<[usize; 3]>),
-        (action_dim, discrete): (usize, bool),
-        rng: &mut ChaCha8Rng,
-    ) -> Result<Agent> {
-        let hidden = hp.nr_hidden_units as usize;
-        let policy =
-            Policy::new((obs_dim, image), (action_dim, discrete), hidden, hp.std_dev, rng)?;
-        let critic = Critic::new(obs_dim, image, hidden, rng)?;
-        Ok(Agent {
-            policy_optimizer: Adam::new(policy.vars(), hp.learning_rate)
-                .with_max_grad_norm(hp.max_grad_norm),
-            critic_optimizer: Adam::new(critic.vars(), hp.learning_rate)
-                .with_max_grad_norm(hp.max_grad_norm),
-            policy,
-            critic,
-            obs_dim,
-        })
-    }
-
-    /// `nr_epochs` passes over the rollout in shuffled minibatches; each minibatch takes one clipped
-    /// gradient step of the policy and one of the critic.
-    pub fn update(
-        &mut self,
-        buffer: &RolloutBuffer,
-        hp: &Hyperparameters,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(Metrics, u64)> {
-        let one_hot = self.policy.is_discrete().then_some(self.policy.action_dim);
-        let clip = hp.clip_range as f32;
-        let (mut sums, mut steps) = ([0.0f64; 7], 0u64);
-        let mut order: Vec<usize> = (0..buffer.len * buffer.nr_envs).collect();
-        let mut minibatch = Minibatch::default();
-        for _ in 0..hp.nr_epochs {
-            order.shuffle(rng);
-            for indices in order.chunks_exact(hp.minibatch_size as usize) {
-                buffer.gather(indices.iter().copied(), one_hot, &mut minibatch);
-                let n = minibatch.len();
-                let obs = batch(&minibatch.observations, self.obs_dim)?;
-                let actions = batch(&minibatch.actions, minibatch.actions.len() / n)?;
-                let old_log_probs = Tensor::from_slice(&minibatch.old_log_probs, n, obs.device())?;
-                let advantages = Tensor::from_slice(&minibatch.advantages, n, obs.device())?;
-                let returns = Tensor::from_slice(&minibatch.returns, n, obs.device())?;
-
-                // Policy: maximise min(ratio A, clip(ratio) A), plus the entropy bonus.
-                let evaluation = self.policy.evaluate(&obs, &actions)?;
-                let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
-                let ratio = log_ratio.exp()?;
-                let policy_gradient_loss = clipped_surrogate_loss(&ratio, &advantages, clip)?;
-                let entropy_loss = evaluation.entropy.mean_all()?.neg()?;
-                let policy_loss = (&policy_gradient_loss + (&entropy_loss * hp.entropy_coef)?)?;
-                let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
-
-                let critic_loss =
-                    critic_loss(&self.critic.forward(&obs)?, &returns, hp.critic_coef)?;
-                let critic_grad_norm = self.critic_optimizer.minimize(&critic_loss)?;
-
-                let (approx_kl, clip_fraction) =
-                    ratio_diagnostics(&ratio.to_vec1()?, &log_ratio.to_vec1()?, clip);
-                let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
-                let step = [
-                    scalar(&policy_gradient_loss)?,
-                    scalar(&critic_loss)?,
-                    scalar(&entropy_loss)?,
-                    approx_kl,
-                    clip_fraction,
-                    policy_grad_norm,
-                    critic_grad_norm,
-                ];
-                sums.iter_mut().zip(step).for_each(|(sum, value)| *sum += value);
-                steps += 1;
-            }
-        }
-        let mean = |i: usize| sums[i] / steps.max(1) as f64;
-        let mut metrics = vec![
-            ("loss/policy_gradient_loss", mean(0)),
-            ("loss/critic_loss", mean(1)),
-            ("loss/entropy_loss", mean(2)),
-            ("policy_ratio/approx_kl", mean(3)),
-            ("policy_ratio/clip_fraction", mean(4)),
-            ("gradients/policy_grad_norm", mean(5)),
-            ("gradients/critic_grad_norm", mean(6)),
-            ("v_value/explained_variance", explained_variance(&buffer.values, &buffer.returns)),
-        ];
-        let stds = self.policy.std_devs()?;
-        if !stds.is_empty() {
-            metrics.push((
-                "policy/std_dev",
-                stds.iter().map(|&s| f64::from(s)).sum::<f64>() / stds.len() as f64,
-            ));
-        }
-        Ok((metrics, steps))
-    }
-
-    pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        self.optimizers().into_iter().for_each(|(_, o)| o.learning_rate = learning_rate);
-    }
-
-    /// Samples one action per row of `observations` (one forward pass for all copies), with its
-    /// log-probability and the critic's value.
-    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
-        let sample = self.policy.act(observations, self.obs_dim, rng)?;
-        let values = self.values(observations)?;
-        Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
-    }
-
-    /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.
-    pub fn act_deterministic(&self, observations: &[f32]) -> Result<Vec<f32>> {
-        self.policy.act_deterministic(observations, self.obs_dim)
-    }
-
-    pub fn values(&self, observations: &[f32]) -> Result<Vec<f32>> {
-        self.critic.values(observations, self.obs_dim)
-    }
+/// A new agent: RL-X's networks and Adam for this algorithm's hyperparameters.
+pub fn new_agent(
+    hp: &Hyperparameters,
+    observations: (usize, Option<[usize; 3]>),
+    actions: (usize, bool),
+    rng: &mut ChaCha8Rng,
+) -> Result<Agent> {
+    let networks = (hp.nr_hidden_units as usize, hp.std_dev);
+    Ok(Agent::new(observations, actions, networks, (hp.learning_rate, hp.max_grad_norm), rng)?)
 }
 
-/// Checkpoint names: `policy.i`, `critic.i`.
-impl Checkpointed for Agent {
-    fn variables(&self) -> Vec<(String, Var)> {
-        let mut vars = numbered("policy", self.policy.vars());
-        vars.extend(numbered("critic", self.critic.vars()));
-        vars
-    }
+/// `nr_epochs` passes over the rollout in shuffled minibatches; each minibatch takes one clipped
+/// gradient step of the policy and one of the critic.
+pub fn update(
+    agent: &mut Agent,
+    buffer: &RolloutBuffer,
+    hp: &Hyperparameters,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Metrics, u64)> {
+    let one_hot = agent.policy.is_discrete().then_some(agent.policy.action_dim);
+    let clip = hp.clip_range as f32;
+    let (mut sums, mut steps) = ([0.0f64; 7], 0u64);
+    let mut order: Vec<usize> = (0..buffer.len * buffer.nr_envs).collect();
+    let mut minibatch = Minibatch::default();
+    for _ in 0..hp.nr_epochs {
+        order.shuffle(rng);
+        for indices in order.chunks_exact(hp.minibatch_size as usize) {
+            buffer.gather(indices.iter().copied(), one_hot, &mut minibatch);
+            let n = minibatch.len();
+            let obs = batch(&minibatch.observations, agent.obs_dim())?;
+            let actions = batch(&minibatch.actions, minibatch.actions.len() / n)?;
+            let old_log_probs = Tensor::from_slice(&minibatch.old_log_probs, n, obs.device())?;
+            let advantages = Tensor::from_slice(&minibatch.advantages, n, obs.device())?;
+            let returns = Tensor::from_slice(&minibatch.returns, n, obs.device())?;
 
-    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
-        vec![
-            ("policy_optimizer", &mut self.policy_optimizer),
-            ("critic_optimizer", &mut self.critic_optimizer),
-        ]
+            // Policy: maximise min(ratio A, clip(ratio) A), plus the entropy bonus.
+            let evaluation = agent.policy.evaluate(&obs, &actions)?;
+            let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
+            let ratio = log_ratio.exp()?;
+            let policy_gradient_loss = clipped_surrogate_loss(&ratio, &advantages, clip)?;
+            let entropy_loss = evaluation.entropy.mean_all()?.neg()?;
+            let policy_loss = (&policy_gradient_loss + (&entropy_loss * hp.entropy_coef)?)?;
+            let policy_grad_norm = agent.policy_optimizer.minimize(&policy_loss)?;
+
+            let critic_loss = critic_loss(&agent.critic.forward(&obs)?, &returns, hp.critic_coef)?;
+            let critic_grad_norm = agent.critic_optimizer.minimize(&critic_loss)?;
+
+            let (approx_kl, clip_fraction) =
+                ratio_diagnostics(&ratio.to_vec1()?, &log_ratio.to_vec1()?, clip);
+            let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
+            let step = [
+                scalar(&policy_gradient_loss)?,
+                scalar(&critic_loss)?,
+                scalar(&entropy_loss)?,
+                approx_kl,
+                clip_fraction,
+                policy_grad_norm,
+                critic_grad_norm,
+            ];
+            sums.iter_mut().zip(step).for_each(|(sum, value)| *sum += value);
+            steps += 1;
+        }
     }
+    let mean = |i: usize| sums[i] / steps.max(1) as f64;
+    let mut metrics = vec![
+        ("loss/policy_gradient_loss", mean(0)),
+        ("loss/critic_loss", mean(1)),
+        ("loss/entropy_loss", mean(2)),
+        ("policy_ratio/approx_kl", mean(3)),
+        ("policy_ratio/clip_fraction", mean(4)),
+        ("gradients/policy_grad_norm", mean(5)),
+        ("gradients/critic_grad_norm", mean(6)),
+        ("v_value/explained_variance", explained_variance(&buffer.values, &buffer.returns)),
+    ];
+    if let Some(std_dev) = agent.mean_std_dev()? {
+        metrics.push(("policy/std_dev", std_dev));
+    }
+    Ok((metrics, steps))
 }
 
 #[cfg(test)]

@@ -30,8 +30,9 @@ pub use ensemble::{Ensemble, EnsembleLinear, EnsembleMlp};
 pub use linear::{Activation, FusedLinear, Linear, Mlp};
 pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};
 pub use policies::{
-    sac_metrics, ActingSample, CriticSteps, Evaluation, PolicyHead, SquashedGaussianPolicy,
-    SquashedSample, StochasticPolicy, TargetEntropy, Temperature, TemperatureStep, ValueCritic,
+    sac_metrics, ActingSample, ActorCritic, CriticSteps, Evaluation, OnPolicyActions, PolicyHead,
+    SquashedGaussianPolicy, SquashedSample, StochasticPolicy, TargetEntropy, Temperature,
+    TemperatureStep, ValueCritic,
 };
 
 use candle_core::{CpuStorage, Device, Layout, Storage, Tensor};

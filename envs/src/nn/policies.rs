@@ -7,6 +7,7 @@
 //!   network (RL-X's PPO shares nothing between the two).
 
 use super::{batch, standard_normal, Activation, Adam, Linear, Mlp, Torso, HALF_LOG_TWO_PI};
+use crate::checkpoint::{numbered, Checkpointed};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
 use rand::Rng;
@@ -471,6 +472,99 @@ impl ValueCritic {
 
     pub fn vars(&self) -> Vec<Var> {
         self.net.vars()
+    }
+}
+
+/// One vector step of an on-policy rollout, as the policy and the critic chose it.
+pub struct OnPolicyActions {
+    /// Raw Gaussian samples (before clipping to the action space) or action indices, one row per copy.
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    /// The critic's values of the observations acted on.
+    pub values: Vec<f32>,
+}
+
+/// The agent of RL-X's PPO and ESPO (their updates differ, their agents do not): a [`StochasticPolicy`] and
+/// a [`ValueCritic`], each with its own Adam behind global-norm gradient clipping. Checkpoint names:
+/// `policy.i`, `critic.i`; `policy_optimizer`, `critic_optimizer`.
+pub struct ActorCritic {
+    pub policy: StochasticPolicy,
+    pub critic: ValueCritic,
+    pub policy_optimizer: Adam,
+    pub critic_optimizer: Adam,
+    obs_dim: usize,
+}
+
+impl ActorCritic {
+    /// `discrete`: a categorical policy over `action_dim` actions, else a Gaussian (starting at `std_dev`).
+    /// `image`: (channels, height, width) of image observations, which get the Nature CNN.
+    pub fn new(
+        (obs_dim, image): (usize, Option<[usize; 3]>),
+        (action_dim, discrete): (usize, bool),
+        (hidden, std_dev): (usize, f64),
+        (learning_rate, max_grad_norm): (f64, f64),
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<ActorCritic> {
+        let policy =
+            StochasticPolicy::new((obs_dim, image), (action_dim, discrete), hidden, std_dev, rng)?;
+        let critic = ValueCritic::new(obs_dim, image, hidden, rng)?;
+        Ok(ActorCritic {
+            policy_optimizer: Adam::new(policy.vars(), learning_rate)
+                .with_max_grad_norm(max_grad_norm),
+            critic_optimizer: Adam::new(critic.vars(), learning_rate)
+                .with_max_grad_norm(max_grad_norm),
+            policy,
+            critic,
+            obs_dim,
+        })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn set_learning_rate(&mut self, learning_rate: f64) {
+        self.policy_optimizer.learning_rate = learning_rate;
+        self.critic_optimizer.learning_rate = learning_rate;
+    }
+
+    /// Samples one action per row of `observations` (one forward pass for all copies), with its
+    /// log-probability and the critic's value.
+    pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
+        let sample = self.policy.act(observations, self.obs_dim, rng)?;
+        let values = self.values(observations)?;
+        Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
+    }
+
+    /// The deterministic action for each row: the Gaussian's mean, or the most likely discrete action.
+    pub fn act_deterministic(&self, observations: &[f32]) -> Result<Vec<f32>> {
+        self.policy.act_deterministic(observations, self.obs_dim)
+    }
+
+    pub fn values(&self, observations: &[f32]) -> Result<Vec<f32>> {
+        self.critic.values(observations, self.obs_dim)
+    }
+
+    /// The policy's mean standard deviation (Gaussian policies), for `policy/std_dev`.
+    pub fn mean_std_dev(&self) -> candle_core::Result<Option<f64>> {
+        let stds = self.policy.std_devs()?;
+        Ok((!stds.is_empty())
+            .then(|| stds.iter().map(|&s| f64::from(s)).sum::<f64>() / stds.len() as f64))
+    }
+}
+
+impl Checkpointed for ActorCritic {
+    fn variables(&self) -> Vec<(String, Var)> {
+        let mut vars = numbered("policy", self.policy.vars());
+        vars.extend(numbered("critic", self.critic.vars()));
+        vars
+    }
+
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            ("policy_optimizer", &mut self.policy_optimizer),
+            ("critic_optimizer", &mut self.critic_optimizer),
+        ]
     }
 }
 
