@@ -8,8 +8,7 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(
-    name = "droq",
+#[command(version, name = "droq",
     about = "Dropout Q-functions (DroQ, Hiraoka et al. 2022) with RL-X's defaults"
 )]
 pub struct Config {
@@ -26,7 +25,7 @@ pub struct Config {
     #[serde(flatten)]
     pub hp: Hyperparameters,
     /// Write `models/latest` every this many env steps (and at the end), with `--save-model`.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(long, default_value_t = 50_000, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub save_latest_frequency: u64,
     /// Also save the replay buffer with `models/latest`, so `--resume` continues with the same data.
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
@@ -37,37 +36,37 @@ pub struct Config {
 #[derive(clap::Args, Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Hyperparameters {
     /// Env steps to train for (all copies together).
-    #[arg(long, default_value_t = 1_000_000_000)]
+    #[arg(long, default_value_t = 1_000_000_000, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub total_timesteps: u64,
     /// Adam step size of policy, critics and temperature.
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = 3e-4, value_parser = envs::run::flags::positive, allow_negative_numbers = true)]
     pub learning_rate: f64,
     /// Decay the learning rate linearly to 0 over the run.
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub anneal_learning_rate: bool,
     /// Transitions the replay buffer holds.
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(long, default_value_t = 1_000_000, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub buffer_size: u64,
     /// Env steps of uniformly random actions before learning starts.
     #[arg(long, default_value_t = 5000)]
     pub learning_starts: u64,
     /// Transitions per gradient step.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub batch_size: u64,
     /// Polyak factor of the target critics: target = (1 - tau) target + tau critic.
-    #[arg(long, default_value_t = 0.005)]
+    #[arg(long, default_value_t = 0.005, value_parser = envs::run::flags::fraction, allow_negative_numbers = true)]
     pub tau: f64,
     /// Discount factor.
-    #[arg(long, default_value_t = 0.99)]
+    #[arg(long, default_value_t = 0.99, value_parser = envs::run::flags::unit_interval, allow_negative_numbers = true)]
     pub gamma: f64,
     /// Entropy the temperature is tuned towards: `auto` is -(action dimensions).
     #[arg(long, default_value = "auto", allow_negative_numbers = true)]
     pub target_entropy: TargetEntropy,
     /// Lower clip of the policy's log standard deviation.
-    #[arg(long, default_value_t = -20.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = -20.0, value_parser = envs::run::flags::finite, allow_negative_numbers = true)]
     pub log_std_min: f64,
     /// Upper clip of the policy's log standard deviation.
-    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 2.0, value_parser = envs::run::flags::finite, allow_negative_numbers = true)]
     pub log_std_max: f64,
     /// Critics in the ensemble.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..))]
@@ -79,30 +78,23 @@ pub struct Hyperparameters {
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     pub q_update_steps: u64,
     /// Probability that dropout zeroes a critic's hidden unit (in every critic pass, targets included).
-    #[arg(long, default_value_t = 0.01, value_parser = parse_dropout_rate)]
+    #[arg(long, default_value_t = 0.01, value_parser = envs::run::flags::dropout_rate, allow_negative_numbers = true)]
     pub dropout_rate: f64,
     /// How the policy loss combines the critics: `mean` (the DroQ and REDQ papers) or `min` (RL-X's).
     #[arg(long, value_enum, default_value_t = PolicyQ::Mean)]
     pub policy_q: PolicyQ,
     /// Units of each of the two hidden layers of policy and critics.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub nr_hidden_units: u64,
     /// Log (console, CSV, TensorBoard) every this many env steps.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub logging_frequency: u64,
     /// Evaluate the deterministic policy every this many env steps (-1: never).
-    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = -1, value_parser = envs::run::flags::period_or_never, allow_negative_numbers = true)]
     pub evaluation_frequency: i64,
     /// Episodes per evaluation.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub evaluation_episodes: u64,
-}
-
-fn parse_dropout_rate(text: &str) -> Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(rate) if (0.0..1.0).contains(&rate) => Ok(rate),
-        _ => Err(format!("expected a probability in [0, 1), got `{text}`")),
-    }
 }
 
 /// The critics' value the policy maximises.

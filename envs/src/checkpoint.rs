@@ -125,17 +125,37 @@ pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(
             dir.join("models/best").display()
         );
     }
-    match value.get("algorithm").and_then(|a| a.as_str()) {
+    // Models saved before config.json recorded the algorithm: tell it by the hyperparameters' names.
+    let saved = match value.get("algorithm").and_then(|a| a.as_str()) {
+        Some(saved) => Some(saved.to_string()),
+        None => algorithm_of(&value["hyperparameters"]).map(String::from),
+    };
+    match saved {
         Some(saved) if saved != algorithm && !algorithm.is_empty() => {
-            bail!(
-                "{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)",
-                dir.display()
-            )
+            bail!("{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)", dir.display())
         }
         _ => {}
     }
-    serde_json::from_value(value)
-        .with_context(|| format!("{} is not a saved {algorithm} model", path.display()))
+    serde_json::from_value(value).with_context(|| {
+        format!("{} is not a saved {algorithm} model: pass a models/best or models/latest folder of a {algorithm} run", path.display())
+    })
+}
+
+/// The algorithm whose hyperparameters these are, by the flags only it has (for models saved before
+/// config.json recorded it).
+fn algorithm_of(hyperparameters: &serde_json::Value) -> Option<&'static str> {
+    let has = |key: &str| hyperparameters.get(key).is_some();
+    Some(match () {
+        _ if has("agent_learning_rate") => "mpo",
+        _ if has("max_ratio_delta") => "espo",
+        _ if has("clip_range") => "ppo",
+        _ if has("nr_atoms_per_net") => "tqc",
+        _ if has("nr_heads_per_net") => "aqe",
+        _ if has("dropout_rate") => "droq",
+        _ if has("in_target_minimization_size") => "redq",
+        _ if has("log_std_min") => "sac",
+        _ => return None,
+    })
 }
 
 fn not_a_model(dir: &Path, algorithm: &str) -> String {

@@ -7,8 +7,7 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(
-    name = "ppo",
+#[command(version, name = "ppo",
     about = "Proximal Policy Optimization (Schulman et al. 2017) with RL-X's defaults"
 )]
 pub struct Config {
@@ -26,7 +25,7 @@ pub struct Config {
     pub hp: Hyperparameters,
     /// Write `models/latest` after the first iteration that ends at or past every multiple of this many env
     /// steps (and at the end), with `--save-model`.
-    #[arg(long, default_value_t = 500_000)]
+    #[arg(long, default_value_t = 500_000, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub save_latest_frequency: u64,
 }
 
@@ -34,10 +33,10 @@ pub struct Config {
 #[derive(clap::Args, Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Hyperparameters {
     /// Env steps to train for (all copies together); training stops after the iteration that reaches it.
-    #[arg(long, default_value_t = 1_000_000_000)]
+    #[arg(long, default_value_t = 1_000_000_000, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub total_timesteps: u64,
     /// Adam step size of policy and critic.
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = 3e-4, value_parser = envs::run::flags::positive, allow_negative_numbers = true)]
     pub learning_rate: f64,
     /// Decay the learning rate linearly to 0 over the run (set once per iteration).
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
@@ -52,25 +51,25 @@ pub struct Hyperparameters {
     #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
     pub minibatch_size: u64,
     /// Discount factor.
-    #[arg(long, default_value_t = 0.99)]
+    #[arg(long, default_value_t = 0.99, value_parser = envs::run::flags::unit_interval, allow_negative_numbers = true)]
     pub gamma: f64,
     /// GAE's lambda: 0 is the one-step TD error, 1 the Monte Carlo return.
-    #[arg(long, default_value_t = 0.95)]
+    #[arg(long, default_value_t = 0.95, value_parser = envs::run::flags::unit_interval, allow_negative_numbers = true)]
     pub gae_lambda: f64,
     /// The surrogate clips the probability ratio to [1 - clip_range, 1 + clip_range].
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(long, default_value_t = 0.2, value_parser = envs::run::flags::positive, allow_negative_numbers = true)]
     pub clip_range: f64,
     /// Weight of the entropy bonus in the policy loss.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = envs::run::flags::non_negative, allow_negative_numbers = true)]
     pub entropy_coef: f64,
     /// Weight of the critic's loss, 0.5 (V - R)^2.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = envs::run::flags::non_negative, allow_negative_numbers = true)]
     pub critic_coef: f64,
     /// Each network's gradient is rescaled to at most this global L2 norm.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = envs::run::flags::positive, allow_negative_numbers = true)]
     pub max_grad_norm: f64,
     /// Initial standard deviation of the Gaussian policy (continuous actions).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = envs::run::flags::positive, allow_negative_numbers = true)]
     pub std_dev: f64,
     /// Units of each of the two hidden layers of policy and critic.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
@@ -83,9 +82,9 @@ pub struct Hyperparameters {
     pub normalize_rewards: bool,
     /// Evaluate the deterministic policy every this many env steps (-1: never), after the iteration that
     /// reaches each multiple.
-    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = -1, value_parser = envs::run::flags::period_or_never, allow_negative_numbers = true)]
     pub evaluation_frequency: i64,
     /// Episodes per evaluation.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub evaluation_episodes: u64,
 }

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "envs", about = "Inspect, trace and benchmark the rlx-rs environments")]
+#[command(name = "envs", version, about = "Inspect, trace and benchmark the rlx-rs environments")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -57,8 +57,20 @@ enum Command {
     },
 }
 
+/// Writes one line to standard output (an error, not a panic, when the reader has gone).
+macro_rules! out {
+    ($($arg:tt)*) => { writeln!(std::io::stdout().lock(), $($arg)*)? };
+}
+
 fn main() {
     if let Err(error) = run(Cli::parse()) {
+        // `envs list | head -3`: the reader closed the pipe; what it wanted it has.
+        let broken_pipe = error.chain().any(|cause| {
+            cause.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+        });
+        if broken_pipe {
+            return;
+        }
         eprintln!("error: {error:#}");
         std::process::exit(1);
     }
@@ -67,16 +79,17 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::List => {
-            println!("{:<30} {:<30} family", "id", "short name");
+            out!("{:<30} {:<30} family", "id", "short name");
             for r in envs::registered() {
-                println!("{:<30} {:<30} {}", r.id, r.short_name, r.family);
+                out!("{:<30} {:<30} {}", r.id, r.short_name, r.family);
             }
-            print_atari_games();
+            print_atari_games()?;
+            out!("{:<30} {:<30} socket (an env served by a client over TCP: envs/PROTOCOL.md)", "socket", "socket");
             Ok(())
         }
         Command::Info { name } => {
             let env = envs::make(&name)?;
-            println!("{}", serde_json::to_string_pretty(env.spec())?);
+            out!("{}", serde_json::to_string_pretty(env.spec())?);
             Ok(())
         }
         Command::Trace { name, seed, init_state, actions, random_actions } => {
@@ -223,18 +236,20 @@ fn bench(args: &envs::EnvArgs, steps: u64, seed: u64) -> Result<()> {
         "seconds": seconds,
         "steps_per_second": env_steps as f64 / seconds,
     });
-    println!("{result}");
+    out!("{result}");
     Ok(())
 }
 
 #[cfg(feature = "atari")]
-fn print_atari_games() {
+fn print_atari_games() -> Result<()> {
     for id in envs::atari::available_games() {
-        println!("{id:<30} {id:<30} atari");
+        out!("{id:<30} {id:<30} atari");
     }
+    Ok(())
 }
 
 #[cfg(not(feature = "atari"))]
-fn print_atari_games() {
-    println!("ALE/<Game>-v5                  (build with --features atari)  atari");
+fn print_atari_games() -> Result<()> {
+    out!("ALE/<Game>-v5                  (build with --features atari)  atari");
+    Ok(())
 }

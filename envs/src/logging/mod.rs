@@ -45,7 +45,7 @@ pub struct RunArgs {
     #[arg(long, default_value = "placeholder")]
     pub exp_name: String,
     /// Run folder under the experiment (default: the start time in Unix seconds).
-    #[arg(long, default_value_t = default_run_name())]
+    #[arg(long, default_value_t = default_run_name(), hide_default_value = true)]
     pub run_name: String,
     /// Print RL-X's table of all metrics at each log step (otherwise one progress line).
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
@@ -92,8 +92,6 @@ pub struct Logger {
     nr_episodes: u64,
     total_timesteps: u64,
     started: Instant,
-    /// The step this process started at (non-zero when resumed), for the ETA.
-    start_step: u64,
     last_write: (Instant, u64),
 }
 
@@ -189,7 +187,6 @@ impl Logger {
             nr_episodes,
             total_timesteps,
             started: now,
-            start_step: global_step,
             last_write: (now, global_step),
         })
     }
@@ -302,9 +299,9 @@ impl Logger {
     fn progress_line(&self, global_step: u64, sps: f64) -> String {
         let elapsed = self.started.elapsed();
         let remaining = self.total_timesteps.saturating_sub(global_step);
-        let average_sps = (global_step - self.start_step) as f64 / elapsed.as_secs_f64().max(1e-9);
-        let eta =
-            (average_sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / average_sps));
+        // The ETA at the rate since the last row: the whole run's average would count the fast random
+        // warm-up of the off-policy algorithms and promise far too early an end.
+        let eta = (sps > 0.0).then(|| Duration::from_secs_f64(remaining as f64 / sps));
         let done = 100.0 * global_step as f64 / self.total_timesteps.max(1) as f64;
         let recent = match self.recent_return() {
             Some(r) => format!("return {r:.2} (last {})", self.recent_returns.len()),

@@ -41,6 +41,9 @@ impl SquashedGaussianPolicy {
         (log_std_min, log_std_max): (f64, f64),
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<SquashedGaussianPolicy> {
+        if log_std_min >= log_std_max {
+            candle_core::bail!("--log-std-min ({log_std_min}) must be below --log-std-max ({log_std_max})");
+        }
         Ok(SquashedGaussianPolicy {
             trunk: Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, rng)?,
             mean: Linear::pytorch_default(hidden, action_dim, rng)?,
@@ -114,10 +117,36 @@ impl SquashedGaussianPolicy {
 }
 
 /// The entropy SAC's temperature steers towards: `auto` (-|A|, as SAC's authors tune it) or a fixed value.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+/// Written in config.json as the command line takes it (`"auto"` or a number); runs saved with the older
+/// `"Auto"` / `{"Value": -1.0}` read back.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum TargetEntropy {
     Auto,
     Value(f64),
+}
+
+impl serde::Serialize for TargetEntropy {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            TargetEntropy::Auto => serializer.serialize_str("auto"),
+            TargetEntropy::Value(v) => serializer.serialize_f64(*v),
+        }
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for TargetEntropy {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        match serde_json::Value::deserialize(deserializer)? {
+            serde_json::Value::Number(n) => n.as_f64().map(TargetEntropy::Value).ok_or_else(|| D::Error::custom("a finite number")),
+            serde_json::Value::String(text) if text.eq_ignore_ascii_case("auto") => Ok(TargetEntropy::Auto),
+            serde_json::Value::Object(map) => match map.get("Value").and_then(|v| v.as_f64()) {
+                Some(v) => Ok(TargetEntropy::Value(v)),
+                None => Err(D::Error::custom("expected \"auto\" or a number")),
+            },
+            other => Err(D::Error::custom(format!("expected \"auto\" or a number, got {other}"))),
+        }
+    }
 }
 
 impl std::str::FromStr for TargetEntropy {
@@ -125,10 +154,10 @@ impl std::str::FromStr for TargetEntropy {
     fn from_str(text: &str) -> Result<Self, Self::Err> {
         match text {
             "auto" => Ok(TargetEntropy::Auto),
-            number => number
-                .parse()
-                .map(TargetEntropy::Value)
-                .map_err(|_| format!("expected `auto` or a number, got `{number}`")),
+            number => match number.parse::<f64>() {
+                Ok(value) if value.is_finite() => Ok(TargetEntropy::Value(value)),
+                _ => Err(format!("expected `auto` or a finite number, got `{number}`")),
+            },
         }
     }
 }
@@ -638,6 +667,17 @@ mod tests {
         assert!((log_prob - expected).abs() < 1e-5, "{log_prob} vs {expected}");
         let actions: Vec<f32> = sample.action.flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(actions, policy.act_deterministic(&[0.5, -0.1, 0.2], 3).unwrap());
+    }
+
+    /// config.json writes the target entropy as the command line takes it, and reads the older forms too.
+    #[test]
+    fn target_entropy_reads_and_writes_as_typed() {
+        assert_eq!(serde_json::to_value(TargetEntropy::Auto).unwrap(), serde_json::json!("auto"));
+        assert_eq!(serde_json::to_value(TargetEntropy::Value(-1.0)).unwrap(), serde_json::json!(-1.0));
+        for (text, expected) in [("\"auto\"", TargetEntropy::Auto), ("\"Auto\"", TargetEntropy::Auto), ("-1.5", TargetEntropy::Value(-1.5)), ("{\"Value\": -1.0}", TargetEntropy::Value(-1.0))] {
+            assert_eq!(serde_json::from_str::<TargetEntropy>(text).unwrap(), expected, "{text}");
+        }
+        assert!("inf".parse::<TargetEntropy>().is_err() && "lots".parse::<TargetEntropy>().is_err());
     }
 
     /// The temperature's loss is alpha (-log pi - target): at alpha 1 with entropy below the target, a step

@@ -8,6 +8,7 @@
 //! a saved model carries) with RL-X's names. [`parse_config`] and [`Training::open`] read the flags they
 //! need from the flattened config by those names.
 
+pub mod flags;
 mod off_policy;
 mod on_policy;
 mod training;
@@ -63,9 +64,11 @@ pub struct RunnerArgs {
     #[arg(long, conflicts_with = "load_model")]
     pub resume: Option<PathBuf>,
     /// Deterministic episodes that `--mode test` runs.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub nr_test_episodes: u64,
-    /// Compute threads for candle (1 is fastest for these network sizes on 2 cores).
+    /// Compute threads of candle's ops (1 is fastest at these network sizes on 2 cores). Not a limit on the
+    /// process: critics of 128 units or more compute their halves on a second thread, `--env-threads`
+    /// steps the env copies on more, and MuJoCo's and the logger's own work comes on top.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub threads: u64,
 }
@@ -87,10 +90,13 @@ pub fn set_threads(threads: u64) {
 
 /// The configuration of this run: the command line, then RL-X's rules.
 /// - `--load-model DIR`: the model's hyperparameters (`H`'s keys), except those given on the command line;
-///   in test mode without `--env`, the env the model was trained on.
-/// - `--resume RUN_DIR`: the run's saved configuration, with hyperparameters given on the command line
-///   applied on top (so `--total-timesteps` can extend a run), logging back into that same folder.
-/// - `--mode test` needs `--load-model` and writes nothing.
+///   without `--env`, the env the model was trained on.
+/// - `--resume RUN_DIR`: the run's saved configuration, with the hyperparameters and the run-time flags
+///   given on the command line applied on top (so `--total-timesteps` can extend a run), logging back into
+///   that same folder. Flags that would make it another run (`--env`, `--nr-envs`, `--seed`, the run
+///   folder's names) are refused when they differ from the saved ones.
+/// - `--mode test` needs `--load-model` and writes nothing; `--mode show-config` prints what a run would use
+///   (with `--resume`, the resumed configuration) and runs nothing.
 ///
 /// Also sets the thread count (see [`set_threads`]).
 pub fn parse_config<C, H>(algorithm: &str) -> Result<C>
@@ -98,7 +104,10 @@ where
     C: clap::Parser + Serialize + DeserializeOwned,
     H: clap::Args,
 {
-    let matches = C::command().get_matches();
+    let matches = match C::command().try_get_matches() {
+        Ok(matches) => matches,
+        Err(error) => exit_with_suggestion::<C>(error),
+    };
     let config = C::from_arg_matches(&matches)?;
     let given = |key: &str| matches.value_source(key) == Some(ValueSource::CommandLine);
     let hyperparameters: Vec<String> = H::augment_args(clap::Command::new("hyperparameters"))
@@ -106,24 +115,23 @@ where
         .map(|arg| arg.get_id().to_string())
         .collect();
     let mut value = serde_json::to_value(&config)?;
+    if value["mode"] == "test" && !value["resume"].is_null() {
+        bail!("--mode test tests a saved model and --resume continues training: to test the run's latest model, pass --load-model <run>/models/latest instead of --resume");
+    }
     if let Some(dir) = value["load_model"].as_str().map(PathBuf::from) {
-        let path = crate::checkpoint::resolve(&dir)?.join(crate::checkpoint::CONFIG);
-        let saved = read_json(&path).with_context(|| {
-            format!("{} is not a saved {algorithm} model (no config.json); pass a run's models/best or models/latest folder", dir.display())
-        })?;
+        let info = crate::checkpoint::read_info::<Value, Value>(&dir, algorithm)?;
         for key in hyperparameters.iter().filter(|key| !given(key)) {
-            if let Some(saved_value) = saved["hyperparameters"].get(key) {
+            if let Some(saved_value) = info.hyperparameters.get(key) {
                 value[key] = saved_value.clone();
             }
         }
-        if value["mode"] == "test" && !given("env") {
-            if let Some(env_id) = saved.get("env_id") {
-                value["env"] = env_id.clone();
-            }
+        // Without --env, a model trains on and is tested on the env it was trained on.
+        if !given("env") {
+            value["env"] = Value::from(info.env_id);
         }
     }
     if let Some(run_dir) = value["resume"].as_str().map(PathBuf::from) {
-        value = resumed_config(&run_dir, &value, &hyperparameters, &matches)?;
+        value = resumed_config::<C>(&run_dir, &value, &hyperparameters, &matches)?;
     }
     set_threads(value["threads"].as_u64().unwrap_or(1));
     if value["mode"] == "test" {
@@ -137,29 +145,101 @@ where
     serde_json::from_value(value).context("the merged configuration")
 }
 
+/// Prints clap's error and exits with its status (2 for usage errors). For an unknown flag, suggests the
+/// flag it most likely meant by edit distance with swaps (`--evn` -> `--env`), where clap's own guess,
+/// which counts no swaps, misses it.
+fn exit_with_suggestion<C: clap::CommandFactory>(error: clap::Error) -> ! {
+    use clap::error::{ContextKind, ContextValue, ErrorKind};
+    if error.kind() == ErrorKind::UnknownArgument {
+        if let Some(ContextValue::String(typed)) = error.get(ContextKind::InvalidArg) {
+            let flag = typed.trim_start_matches('-').split('=').next().unwrap_or_default().to_string();
+            let command = C::command();
+            let best = command
+                .get_arguments()
+                .filter_map(|arg| arg.get_long())
+                .map(|long| (edit_distance(&flag, long), long.to_string()))
+                .min();
+            if let Some((distance, long)) = best.filter(|(d, _)| *d <= 2 && !flag.is_empty()) {
+                let _ = distance;
+                let mut command = command;
+                command.error(ErrorKind::UnknownArgument, format!("unexpected argument '{typed}'; did you mean '--{long}'? (see --help)")).exit();
+            }
+        }
+    }
+    error.exit()
+}
+
+/// The optimal string alignment distance: insertions, deletions, substitutions and swaps of neighbours
+/// each cost 1.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
+    let mut d = vec![vec![0usize; b.len() + 1]; a.len() + 1];
+    for (i, row) in d.iter_mut().enumerate() {
+        row[0] = i;
+    }
+    for j in 0..=b.len() {
+        d[0][j] = j;
+    }
+    for i in 1..=a.len() {
+        for j in 1..=b.len() {
+            let cost = usize::from(a[i - 1] != b[j - 1]);
+            d[i][j] = (d[i - 1][j] + 1).min(d[i][j - 1] + 1).min(d[i - 1][j - 1] + cost);
+            if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
+                d[i][j] = d[i][j].min(d[i - 2][j - 2] + 1);
+            }
+        }
+    }
+    d[a.len()][b.len()]
+}
+
 fn read_json(path: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(path)?;
     serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))
 }
 
-/// The saved configuration of the run in `run_dir` with the hyperparameters given on this command line
-/// (from `current`) applied on top, logging back into that folder.
-fn resumed_config(
+/// Flags that define which run a run folder holds: they cannot change when it resumes.
+const FIXED_ON_RESUME: [&str; 7] = ["env", "nr_envs", "seed", "runs_dir", "project_name", "exp_name", "run_name"];
+
+/// Whether a saved and a given value of `key` are the same setting (an env by either of its names).
+fn same_setting(key: &str, saved: Option<&Value>, given: Option<&Value>) -> bool {
+    let id = |value: Option<&Value>| value.and_then(Value::as_str).and_then(|name| crate::lookup(name).ok()).map(|r| r.id);
+    saved == given || (key == "env" && id(saved).is_some() && id(saved) == id(given))
+}
+
+/// The saved configuration of the run in `run_dir` with the hyperparameters and run-time flags given on
+/// this command line (from `current`) applied on top, logging back into that folder.
+fn resumed_config<C: clap::CommandFactory>(
     run_dir: &Path,
     current: &Value,
     hyperparameters: &[String],
     matches: &ArgMatches,
 ) -> Result<Value> {
     let path = run_dir.join("config.json");
-    let saved = read_json(&path)
-        .with_context(|| format!("{} is not a run folder (no config.json)", run_dir.display()))?;
+    let saved = read_json(&path).with_context(|| {
+        format!("{} is not a run folder (no config.json); pass a run's folder, runs/<project>/<experiment>/<run>", run_dir.display())
+    })?;
     let Some(mut config) = saved.get("config").cloned() else {
-        bail!("{} is not a run's config.json (no `config`): pass the run folder, e.g. runs/<project>/<experiment>/<run>", path.display());
+        let hint = match run_dir.file_name().and_then(|n| n.to_str()) {
+            Some(name) if name.starts_with("latest") || name.starts_with("best") => {
+                format!(" (that is a saved model: the run folder is {})", run_dir.ancestors().nth(2).unwrap_or(run_dir).display())
+            }
+            _ => String::new(),
+        };
+        bail!("{} is not a run folder: pass runs/<project>/<experiment>/<run>{hint}", run_dir.display());
     };
-    for key in hyperparameters {
-        if matches.value_source(key) == Some(ValueSource::CommandLine) {
-            config[key] = current[key].clone();
+    for arg in C::command().get_arguments() {
+        let key = arg.get_id().as_str();
+        if matches.value_source(key) != Some(ValueSource::CommandLine) || ["resume", "mode"].contains(&key) {
+            continue;
         }
+        if FIXED_ON_RESUME.contains(&key) && !hyperparameters.iter().any(|h| h == key) {
+            if !same_setting(key, config.get(key), current.get(key)) {
+                let flag = format!("--{}", arg.get_long().unwrap_or(key));
+                bail!("{flag} cannot change when a run resumes (the run in {} has {}): drop {flag}, or start a new run", run_dir.display(), config[key]);
+            }
+            continue;
+        }
+        config[key] = current[key].clone();
     }
     let names: Vec<String> = run_dir.iter().map(|c| c.to_string_lossy().into_owned()).collect();
     let [.., project, experiment, run] = names.as_slice() else {
@@ -171,7 +251,11 @@ fn resumed_config(
     config["exp_name"] = Value::from(experiment.clone());
     config["run_name"] = Value::from(run.clone());
     config["resume"] = Value::from(run_dir.to_string_lossy().into_owned());
-    config["mode"] = Value::from("train");
+    // show-config prints the resumed configuration; anything else continues training.
+    config["mode"] = match current["mode"] == "show-config" {
+        true => Value::from("show-config"),
+        false => Value::from("train"),
+    };
     config["threads"] = current["threads"].clone();
     Ok(config)
 }
