@@ -8,7 +8,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "aqe",
+#[command(
+    version,
+    name = "aqe",
     about = "Aggressive Q-learning with ensembles (AQE, Wu et al. 2021) with RL-X's defaults"
 )]
 pub struct Config {

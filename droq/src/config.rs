@@ -8,7 +8,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "droq",
+#[command(
+    version,
+    name = "droq",
     about = "Dropout Q-functions (DroQ, Hiraoka et al. 2022) with RL-X's defaults"
 )]
 pub struct Config {

@@ -132,7 +132,10 @@ pub fn read_info<H: DeserializeOwned, X: DeserializeOwned>(
     };
     match saved {
         Some(saved) if saved != algorithm && !algorithm.is_empty() => {
-            bail!("{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)", dir.display())
+            bail!(
+                "{} holds a {saved} model; `{algorithm}` cannot load it (use `{saved}`)",
+                dir.display()
+            )
         }
         _ => {}
     }

@@ -7,7 +7,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "espo",
+#[command(
+    version,
+    name = "espo",
     about = "Early Stopping Policy Optimization (Sun et al. 2022) with RL-X's defaults"
 )]
 pub struct Config {

@@ -7,7 +7,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "mpo",
+#[command(
+    version,
+    name = "mpo",
     about = "Maximum a Posteriori Policy Optimisation (Abdolmaleki et al. 2018) with RL-X's (Acme's) defaults"
 )]
 pub struct Config {

@@ -7,7 +7,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "ppo",
+#[command(
+    version,
+    name = "ppo",
     about = "Proximal Policy Optimization (Schulman et al. 2017) with RL-X's defaults"
 )]
 pub struct Config {

@@ -8,7 +8,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "redq",
+#[command(
+    version,
+    name = "redq",
     about = "Randomized Ensembled Double Q-learning (Chen et al. 2021) with RL-X's defaults"
 )]
 pub struct Config {

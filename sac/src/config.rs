@@ -8,7 +8,11 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "sac", about = "Soft Actor-Critic (Haarnoja et al. 2018) with RL-X's defaults")]
+#[command(
+    version,
+    name = "sac",
+    about = "Soft Actor-Critic (Haarnoja et al. 2018) with RL-X's defaults"
+)]
 pub struct Config {
     #[command(flatten)]
     #[serde(flatten)]

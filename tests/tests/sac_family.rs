@@ -106,7 +106,8 @@ fn negative_flag_values_are_accepted() {
             ],
         );
         let config: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-        assert_eq!(config["target_entropy"], serde_json::json!({"Value": -1.0}), "{crate_name}");
+        // As typed on the command line (issue 24: no longer `{"Value": -1.0}`).
+        assert_eq!(config["target_entropy"], serde_json::json!(-1.0), "{crate_name}");
         assert_eq!(config["log_std_min"], serde_json::json!(-5.0), "{crate_name}");
     }
 }

@@ -8,7 +8,9 @@ use envs::EnvArgs;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Clone, Debug, Serialize, Deserialize)]
-#[command(version, name = "tqc",
+#[command(
+    version,
+    name = "tqc",
     about = "Truncated Quantile Critics (Kuznetsov et al. 2020) with RL-X's defaults"
 )]
 pub struct Config {

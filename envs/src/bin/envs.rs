@@ -66,7 +66,9 @@ fn main() {
     if let Err(error) = run(Cli::parse()) {
         // `envs list | head -3`: the reader closed the pipe; what it wanted it has.
         let broken_pipe = error.chain().any(|cause| {
-            cause.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+            cause
+                .downcast_ref::<std::io::Error>()
+                .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
         });
         if broken_pipe {
             return;
@@ -84,7 +86,11 @@ fn run(cli: Cli) -> Result<()> {
                 out!("{:<30} {:<30} {}", r.id, r.short_name, r.family);
             }
             print_atari_games()?;
-            out!("{:<30} {:<30} socket (an env served by a client over TCP: envs/PROTOCOL.md)", "socket", "socket");
+            out!(
+                "{:<30} {:<30} socket (an env served by a client over TCP: envs/PROTOCOL.md)",
+                "socket",
+                "socket"
+            );
             Ok(())
         }
         Command::Info { name } => {

@@ -40,9 +40,11 @@ impl SquashedGaussianPolicy {
         hidden: usize,
         (log_std_min, log_std_max): (f64, f64),
         rng: &mut ChaCha8Rng,
-    ) -> candle_core::Result<SquashedGaussianPolicy> {
+    ) -> Result<SquashedGaussianPolicy> {
         if log_std_min >= log_std_max {
-            candle_core::bail!("--log-std-min ({log_std_min}) must be below --log-std-max ({log_std_max})");
+            anyhow::bail!(
+                "--log-std-min ({log_std_min}) must be below --log-std-max ({log_std_max})"
+            );
         }
         Ok(SquashedGaussianPolicy {
             trunk: Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, rng)?,
@@ -138,8 +140,13 @@ impl<'de> serde::Deserialize<'de> for TargetEntropy {
     fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
         use serde::de::Error;
         match serde_json::Value::deserialize(deserializer)? {
-            serde_json::Value::Number(n) => n.as_f64().map(TargetEntropy::Value).ok_or_else(|| D::Error::custom("a finite number")),
-            serde_json::Value::String(text) if text.eq_ignore_ascii_case("auto") => Ok(TargetEntropy::Auto),
+            serde_json::Value::Number(n) => n
+                .as_f64()
+                .map(TargetEntropy::Value)
+                .ok_or_else(|| D::Error::custom("a finite number")),
+            serde_json::Value::String(text) if text.eq_ignore_ascii_case("auto") => {
+                Ok(TargetEntropy::Auto)
+            }
             serde_json::Value::Object(map) => match map.get("Value").and_then(|v| v.as_f64()) {
                 Some(v) => Ok(TargetEntropy::Value(v)),
                 None => Err(D::Error::custom("expected \"auto\" or a number")),
@@ -673,11 +680,21 @@ mod tests {
     #[test]
     fn target_entropy_reads_and_writes_as_typed() {
         assert_eq!(serde_json::to_value(TargetEntropy::Auto).unwrap(), serde_json::json!("auto"));
-        assert_eq!(serde_json::to_value(TargetEntropy::Value(-1.0)).unwrap(), serde_json::json!(-1.0));
-        for (text, expected) in [("\"auto\"", TargetEntropy::Auto), ("\"Auto\"", TargetEntropy::Auto), ("-1.5", TargetEntropy::Value(-1.5)), ("{\"Value\": -1.0}", TargetEntropy::Value(-1.0))] {
+        assert_eq!(
+            serde_json::to_value(TargetEntropy::Value(-1.0)).unwrap(),
+            serde_json::json!(-1.0)
+        );
+        for (text, expected) in [
+            ("\"auto\"", TargetEntropy::Auto),
+            ("\"Auto\"", TargetEntropy::Auto),
+            ("-1.5", TargetEntropy::Value(-1.5)),
+            ("{\"Value\": -1.0}", TargetEntropy::Value(-1.0)),
+        ] {
             assert_eq!(serde_json::from_str::<TargetEntropy>(text).unwrap(), expected, "{text}");
         }
-        assert!("inf".parse::<TargetEntropy>().is_err() && "lots".parse::<TargetEntropy>().is_err());
+        assert!(
+            "inf".parse::<TargetEntropy>().is_err() && "lots".parse::<TargetEntropy>().is_err()
+        );
     }
 
     /// The temperature's loss is alpha (-log pi - target): at alpha 1 with entropy below the target, a step

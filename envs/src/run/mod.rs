@@ -152,7 +152,8 @@ fn exit_with_suggestion<C: clap::CommandFactory>(error: clap::Error) -> ! {
     use clap::error::{ContextKind, ContextValue, ErrorKind};
     if error.kind() == ErrorKind::UnknownArgument {
         if let Some(ContextValue::String(typed)) = error.get(ContextKind::InvalidArg) {
-            let flag = typed.trim_start_matches('-').split('=').next().unwrap_or_default().to_string();
+            let flag =
+                typed.trim_start_matches('-').split('=').next().unwrap_or_default().to_string();
             let command = C::command();
             let best = command
                 .get_arguments()
@@ -162,7 +163,14 @@ fn exit_with_suggestion<C: clap::CommandFactory>(error: clap::Error) -> ! {
             if let Some((distance, long)) = best.filter(|(d, _)| *d <= 2 && !flag.is_empty()) {
                 let _ = distance;
                 let mut command = command;
-                command.error(ErrorKind::UnknownArgument, format!("unexpected argument '{typed}'; did you mean '--{long}'? (see --help)")).exit();
+                command
+                    .error(
+                        ErrorKind::UnknownArgument,
+                        format!(
+                            "unexpected argument '{typed}'; did you mean '--{long}'? (see --help)"
+                        ),
+                    )
+                    .exit();
             }
         }
     }
@@ -198,11 +206,14 @@ fn read_json(path: &Path) -> Result<Value> {
 }
 
 /// Flags that define which run a run folder holds: they cannot change when it resumes.
-const FIXED_ON_RESUME: [&str; 7] = ["env", "nr_envs", "seed", "runs_dir", "project_name", "exp_name", "run_name"];
+const FIXED_ON_RESUME: [&str; 7] =
+    ["env", "nr_envs", "seed", "runs_dir", "project_name", "exp_name", "run_name"];
 
 /// Whether a saved and a given value of `key` are the same setting (an env by either of its names).
 fn same_setting(key: &str, saved: Option<&Value>, given: Option<&Value>) -> bool {
-    let id = |value: Option<&Value>| value.and_then(Value::as_str).and_then(|name| crate::lookup(name).ok()).map(|r| r.id);
+    let id = |value: Option<&Value>| {
+        value.and_then(Value::as_str).and_then(|name| crate::lookup(name).ok()).map(|r| r.id)
+    };
     saved == given || (key == "env" && id(saved).is_some() && id(saved) == id(given))
 }
 
@@ -221,15 +232,23 @@ fn resumed_config<C: clap::CommandFactory>(
     let Some(mut config) = saved.get("config").cloned() else {
         let hint = match run_dir.file_name().and_then(|n| n.to_str()) {
             Some(name) if name.starts_with("latest") || name.starts_with("best") => {
-                format!(" (that is a saved model: the run folder is {})", run_dir.ancestors().nth(2).unwrap_or(run_dir).display())
+                format!(
+                    " (that is a saved model: the run folder is {})",
+                    run_dir.ancestors().nth(2).unwrap_or(run_dir).display()
+                )
             }
             _ => String::new(),
         };
-        bail!("{} is not a run folder: pass runs/<project>/<experiment>/<run>{hint}", run_dir.display());
+        bail!(
+            "{} is not a run folder: pass runs/<project>/<experiment>/<run>{hint}",
+            run_dir.display()
+        );
     };
     for arg in C::command().get_arguments() {
         let key = arg.get_id().as_str();
-        if matches.value_source(key) != Some(ValueSource::CommandLine) || ["resume", "mode"].contains(&key) {
+        if matches.value_source(key) != Some(ValueSource::CommandLine)
+            || ["resume", "mode"].contains(&key)
+        {
             continue;
         }
         if FIXED_ON_RESUME.contains(&key) && !hyperparameters.iter().any(|h| h == key) {
