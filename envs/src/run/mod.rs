@@ -185,8 +185,8 @@ fn edit_distance(a: &str, b: &str) -> usize {
     for (i, row) in d.iter_mut().enumerate() {
         row[0] = i;
     }
-    for j in 0..=b.len() {
-        d[0][j] = j;
+    for (j, cell) in d[0].iter_mut().enumerate() {
+        *cell = j;
     }
     for i in 1..=a.len() {
         for j in 1..=b.len() {
@@ -534,6 +534,14 @@ mod tests {
         let mut out = [0.0; 4];
         bounds.rescale(&[0.5, -1.0, 3.0, 0.0], &mut out);
         assert_eq!(out, [1.0, 0.0, 2.0, 5.0]);
+    }
+
+    #[test]
+    fn edit_distance_counts_a_swap_as_one() {
+        assert_eq!(edit_distance("evn", "env"), 1);
+        assert_eq!(edit_distance("seed", "seed"), 0);
+        assert_eq!(edit_distance("lerning-rate", "learning-rate"), 1);
+        assert!(edit_distance("evn", "evaluation-episodes") > 2);
     }
 
     #[test]
