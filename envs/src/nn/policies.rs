@@ -163,7 +163,7 @@ impl std::str::FromStr for TargetEntropy {
             "auto" => Ok(TargetEntropy::Auto),
             number => match number.parse::<f64>() {
                 Ok(value) if value.is_finite() => Ok(TargetEntropy::Value(value)),
-                _ => Err(format!("expected `auto` or a finite number, got `{number}`")),
+                _ => Err(format!("expected `auto` or a number, got `{number}`")),
             },
         }
     }
