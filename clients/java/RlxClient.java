@@ -31,21 +31,32 @@ public final class RlxClient implements AutoCloseable {
     private static final byte KIND_OBSERVATION = 1, KIND_ACTION = 2, KIND_STEP = 3;
 
     private final Socket socket;
-    private final InputStream in;
+    private final java.io.BufferedInputStream in;
     private final OutputStream out;
     private final boolean binary;
     private final int observationCount;
     private final ByteArrayOutputStream pending = new ByteArrayOutputStream();
 
+    /** The environment variable that holds a server's shared secret (see envs/PROTOCOL.md, "Tokens"). */
+    public static final String TOKEN_VARIABLE = "RLX_SOCKET_TOKEN";
+
+    /** A client that sends the token in {@value #TOKEN_VARIABLE}, if that is set. */
     public RlxClient(String host, int port, int actionCount, int observationCount, boolean binary) throws IOException {
+        this(host, port, actionCount, observationCount, binary, System.getenv(TOKEN_VARIABLE));
+    }
+
+    /** A client that sends {@code token} (null or empty: none) as the server's shared secret. */
+    public RlxClient(String host, int port, int actionCount, int observationCount, boolean binary, String token)
+            throws IOException {
         this.socket = new Socket(host, port);
         this.socket.setTcpNoDelay(true);
-        this.in = socket.getInputStream();
+        this.in = new java.io.BufferedInputStream(socket.getInputStream());
         this.out = socket.getOutputStream();
         this.binary = binary;
         this.observationCount = observationCount;
         String handshake = "{\"actionCount\": " + actionCount + ", \"observationCount\": " + observationCount
-                + (binary ? ", \"binaryVersion\": " + BINARY_VERSION : "") + "}";
+                + (binary ? ", \"binaryVersion\": " + BINARY_VERSION : "")
+                + (token == null || token.isEmpty() ? "" : ", \"token\": " + quote(token)) + "}";
         out.write(handshake.getBytes(StandardCharsets.UTF_8));
         out.flush();
     }
@@ -77,7 +88,7 @@ public final class RlxClient implements AutoCloseable {
 
     /** The next action, each value in [-1, 1]. */
     public double[] receiveAction() throws IOException {
-        if (binary) {
+        if (binary && !refusalPending()) {
             byte[] header = readExactly(4);
             int length = ByteBuffer.wrap(header).order(ByteOrder.LITTLE_ENDIAN).getInt();
             byte[] body = readExactly(length);
@@ -88,6 +99,8 @@ public final class RlxClient implements AutoCloseable {
             return action;
         }
         String message = readJsonObject();
+        if (message.contains("\"error\"") && !message.contains("\"action\""))
+            throw new IOException("the server refused this client: " + message);
         int key = message.indexOf("\"action\"");
         int open = message.indexOf('[', key), close = message.indexOf(']', open);
         if (key < 0 || open < 0 || close < 0) throw new IOException("no action array in " + message);
@@ -109,6 +122,35 @@ public final class RlxClient implements AutoCloseable {
             throw new IllegalArgumentException("observation of " + observation.length + " values, the handshake said " + observationCount);
         for (double v : observation)
             if (!Double.isFinite(v)) throw new IllegalArgumentException("observation value " + v + " is not finite");
+    }
+
+    /**
+     * A refusal is JSON even in binary mode (it comes before framing starts); an action frame's length prefix
+     * starts with the bytes {"e only for frames over 6.6 MB, so the first three bytes tell them apart.
+     */
+    private boolean refusalPending() throws IOException {
+        if (!in.markSupported()) return false;
+        in.mark(3);
+        byte[] first = new byte[3];
+        int got = 0;
+        while (got < 3) {
+            int read = in.read(first, got, 3 - got);
+            if (read < 0) break;
+            got += read;
+        }
+        in.reset();
+        return got == 3 && first[0] == '{' && first[1] == '"' && first[2] == 'e';
+    }
+
+    /** A JSON string literal of {@code text}. */
+    private static String quote(String text) {
+        StringBuilder quoted = new StringBuilder("\"");
+        for (char c : text.toCharArray()) {
+            if (c == '"' || c == '\\') quoted.append('\\').append(c);
+            else if (c < 0x20) quoted.append(String.format("\\u%04x", (int) c));
+            else quoted.append(c);
+        }
+        return quoted.append('"').toString();
     }
 
     private static ByteBuffer little(int size) {
@@ -173,20 +215,22 @@ public final class RlxClient implements AutoCloseable {
         String host = "localhost";
         int port = 5555;
         boolean binary = false, demo = false;
+        String token = System.getenv(TOKEN_VARIABLE);
         for (int i = 0; i < args.length; i++) {
             switch (args[i]) {
                 case "--host": host = args[++i]; break;
                 case "--port": port = Integer.parseInt(args[++i]); break;
                 case "--binary": binary = true; break;
+                case "--token": token = args[++i]; break;
                 case "--demo": demo = true; break;
                 default: throw new IllegalArgumentException("unknown argument " + args[i]);
             }
         }
         if (!demo) {
-            System.err.println("usage: java RlxClient --demo --port P [--binary] [--host H]");
+            System.err.println("usage: java RlxClient --demo --port P [--binary] [--host H] [--token T]");
             System.exit(2);
         }
-        try (RlxClient client = new RlxClient(host, port, 1, 2, binary)) {
+        try (RlxClient client = new RlxClient(host, port, 1, 2, binary, token)) {
             int step = 0;
             client.sendObservation(new double[] {0, 0});
             while (true) {

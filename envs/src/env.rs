@@ -106,6 +106,13 @@ pub trait Env: Send {
     fn finished_episode(&mut self) -> Option<(f64, usize)> {
         None
     }
+
+    /// True when the last step never happened: the env's process went away mid-step (a socket client's
+    /// disconnect), so its reward and observation are placeholders. The episode ends there (truncated),
+    /// and a learner must store no transition from it.
+    fn step_interrupted(&self) -> bool {
+        false
+    }
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -126,6 +133,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn finished_episode(&mut self) -> Option<(f64, usize)> {
         (**self).finished_episode()
+    }
+    fn step_interrupted(&self) -> bool {
+        (**self).step_interrupted()
     }
 }
 
@@ -175,5 +185,9 @@ impl<E: Env> Env for TimeLimit<E> {
 
     fn finished_episode(&mut self) -> Option<(f64, usize)> {
         self.inner.finished_episode()
+    }
+
+    fn step_interrupted(&self) -> bool {
+        self.inner.step_interrupted()
     }
 }

@@ -26,6 +26,7 @@ pub mod classic;
 pub mod dmc;
 pub mod env;
 pub mod logging;
+pub mod memory;
 pub mod mujoco;
 #[cfg(feature = "nn")]
 pub mod nn;

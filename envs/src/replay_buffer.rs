@@ -83,9 +83,15 @@ impl ReplayBuffer {
     /// Stores every env copy's transition of one vector step: copy `i` went from `observations` row `i`
     /// with `actions` row `i` to `step.next_observations` row `i` (its true next observation, also where
     /// the episode ended and the copy was reset, so a truncated episode bootstraps from where it ended).
+    /// The memory `capacity` transitions take (observation, next observation, action, reward, termination).
+    pub fn bytes_needed(capacity: usize, obs_dim: usize, action_dim: usize) -> u64 {
+        capacity as u64 * (2 * obs_dim as u64 + action_dim as u64 + 2) * 4
+    }
+
     pub fn push_vector_step(&mut self, observations: &[f32], actions: &[f32], step: &VecStep) {
         let (o, a) = (self.obs_dim, self.action_dim);
-        for i in 0..step.rewards.len() {
+        // An interrupted step (a socket client's disconnect) is no transition: nothing to store.
+        for i in (0..step.rewards.len()).filter(|&i| !step.interrupted[i]) {
             self.push(
                 &observations[i * o..(i + 1) * o],
                 &actions[i * a..(i + 1) * a],

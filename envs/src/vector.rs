@@ -39,11 +39,22 @@ pub struct EnvArgs {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     #[serde(default = "default_reconnect")]
     pub reconnect: bool,
-    /// `--env socket`: seconds a connected client may take to answer (0: no limit); past it, training stops
-    /// with an error naming the port.
-    #[arg(long, default_value_t = 60.0)]
+    /// `--env socket`: seconds a connected client may take for any whole message (0: no limit); past it,
+    /// training stops with an error naming the port.
+    #[arg(long, default_value_t = 60.0, value_parser = step_timeout_seconds)]
     #[serde(default = "default_step_timeout")]
     pub step_timeout: f64,
+    /// `--env socket`: the most values a client's handshake may declare for `actionCount` and for
+    /// `observationCount` (networks and buffers are sized from them).
+    #[arg(long, default_value_t = crate::socket::DEFAULT_MAX_VALUES as u64, value_parser = clap::value_parser!(u64).range(1..=1 << 32))]
+    #[serde(default = "default_socket_max_values")]
+    pub socket_max_values: u64,
+    /// `--env socket`: a shared secret every client must send as `"token"` in its handshake. Prefer the
+    /// environment variable (it stays out of `ps`); never written to config.json, so give it again to
+    /// `--resume`.
+    #[arg(long, env = crate::socket::TOKEN_VARIABLE, hide_env_values = true)]
+    #[serde(skip)]
+    pub socket_token: Option<String>,
 }
 
 fn default_ip() -> String {
@@ -58,6 +69,28 @@ fn default_reconnect() -> bool {
 fn default_step_timeout() -> f64 {
     60.0
 }
+fn default_socket_max_values() -> u64 {
+    crate::socket::DEFAULT_MAX_VALUES as u64
+}
+
+/// The longest `--step-timeout` taken as a limit (a year); beyond it, give 0 for none.
+const MAX_STEP_TIMEOUT: f64 = 365.0 * 86400.0;
+
+/// `--step-timeout`: 0 (no limit) or from a millisecond to a year (a read timeout is whole milliseconds
+/// or more; a zero one would mean "none" to the socket).
+fn step_timeout_seconds(text: &str) -> Result<f64, String> {
+    match text.trim().parse::<f64>() {
+        Ok(0.0) => Ok(0.0),
+        Ok(seconds) if (0.001..=MAX_STEP_TIMEOUT).contains(&seconds) => Ok(seconds),
+        Ok(seconds) if seconds.is_finite() && seconds > 0.0 && seconds < 0.001 => {
+            Err(format!("{seconds} s is below the shortest timeout, 0.001 s (0 means no limit)"))
+        }
+        Ok(seconds) if seconds > MAX_STEP_TIMEOUT => {
+            Err(format!("{seconds} s is over a year (0 means no limit)"))
+        }
+        _ => Err(format!("expected seconds >= 0 (0: no limit), got `{text}`")),
+    }
+}
 
 impl EnvArgs {
     /// Whether `--env` names the socket env (served by clients over TCP).
@@ -66,15 +99,25 @@ impl EnvArgs {
     }
 
     pub fn socket_options(&self) -> Result<SocketOptions> {
-        if !(self.step_timeout >= 0.0 && self.step_timeout.is_finite()) {
-            bail!("--step-timeout must be a number of seconds >= 0, got {}", self.step_timeout);
+        // Checked again here for EnvArgs built in code (the command line's parser already checked it).
+        let step_timeout = step_timeout_seconds(&self.step_timeout.to_string())
+            .map_err(|e| anyhow::anyhow!("--step-timeout: {e}"))?;
+        let token =
+            self.socket_token.clone().or_else(|| std::env::var(crate::socket::TOKEN_VARIABLE).ok());
+        if token.as_deref() == Some("") {
+            bail!(
+                "the socket token (--socket-token or {}) is empty",
+                crate::socket::TOKEN_VARIABLE
+            );
         }
         Ok(SocketOptions {
             ip: self.ip.clone(),
             port: self.port,
             reconnect: self.reconnect,
-            step_timeout: (self.step_timeout > 0.0)
-                .then(|| std::time::Duration::from_secs_f64(self.step_timeout)),
+            step_timeout: (step_timeout > 0.0)
+                .then(|| std::time::Duration::from_secs_f64(step_timeout)),
+            max_values: self.socket_max_values as usize,
+            token,
         })
     }
 
@@ -118,6 +161,9 @@ pub struct VecStep {
     pub rewards: Vec<f32>,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
+    /// Steps that never happened ([`Env::step_interrupted`]: a socket client disconnected mid-step): the
+    /// episode ends (truncated) but the transition is a placeholder that learners must not store.
+    pub interrupted: Vec<bool>,
     /// `spec().info_names.len()` values per copy, from the transition's step.
     pub infos: Vec<f64>,
     /// Episodes that ended in this step, by copy index.
@@ -133,6 +179,7 @@ struct Copy {
     reward: f64,
     terminated: bool,
     truncated: bool,
+    interrupted: bool,
     episode_return: f64,
     episode_length: usize,
     ended: Option<(f64, usize)>,
@@ -144,6 +191,7 @@ impl Copy {
         self.reward = step.reward;
         self.terminated = step.terminated;
         self.truncated = step.truncated;
+        self.interrupted = self.env.step_interrupted();
         self.episode_return += step.reward;
         self.episode_length += 1;
         self.ended = None;
@@ -208,6 +256,7 @@ impl VecEnv {
                 reward: 0.0,
                 terminated: false,
                 truncated: false,
+                interrupted: false,
                 episode_return: 0.0,
                 episode_length: 0,
                 ended: None,
@@ -232,6 +281,7 @@ impl VecEnv {
             rewards: vec![0.0; n],
             terminated: vec![false; n],
             truncated: vec![false; n],
+            interrupted: vec![false; n],
             infos: vec![0.0; n * info_dim],
             episodes: Vec::with_capacity(n),
         };
@@ -260,7 +310,8 @@ impl VecEnv {
                 .with_context(|| format!("resetting env copy {i}"))?;
             copy.next_observation.copy_from_slice(&copy.observation);
             copy.info.fill(0.0);
-            (copy.reward, copy.terminated, copy.truncated) = (0.0, false, false);
+            (copy.reward, copy.terminated, copy.truncated, copy.interrupted) =
+                (0.0, false, false, false);
             (copy.episode_return, copy.episode_length, copy.ended) = (0.0, 0, None);
         }
         self.gather();
@@ -324,6 +375,7 @@ impl VecEnv {
             last.rewards[i] = copy.reward as f32;
             last.terminated[i] = copy.terminated;
             last.truncated[i] = copy.truncated;
+            last.interrupted[i] = copy.interrupted;
             if let Some((episode_return, episode_length)) = copy.ended {
                 last.episodes.push(EpisodeEnd { env_index: i, episode_return, episode_length });
             }

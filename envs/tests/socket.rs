@@ -15,6 +15,8 @@ fn options(reconnect: bool, timeout_ms: u64) -> SocketOptions {
         port: 0,
         reconnect,
         step_timeout: Some(Duration::from_millis(timeout_ms)),
+        max_values: envs::socket::DEFAULT_MAX_VALUES,
+        token: None,
     }
 }
 
@@ -182,6 +184,10 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
     let step = env.step(&[0.3], &mut obs, &mut []).unwrap();
     first.join().unwrap();
     assert!(step.truncated && !step.terminated && step.reward == 0.0);
+    assert!(
+        env.step_interrupted(),
+        "a disconnect's step is marked: learners store nothing from it"
+    );
     assert_eq!(obs, [1.0, 1.0], "the final observation is the last one received");
 
     // The next episode starts once the simulator is back.
@@ -202,18 +208,27 @@ fn a_disconnect_mid_episode_truncates_it_and_the_port_waits_for_a_reconnect() {
     assert_eq!(obs, [5.0, 5.0]);
     let step = env.step(&[0.1], &mut obs, &mut []).unwrap();
     assert_eq!((step.reward, obs), (2.0, [6.0, 6.0]));
+    assert!(!env.step_interrupted());
     second.join().unwrap();
 
-    // A reconnecting client must serve the same env.
+    // A reconnecting client must serve the same env: one that does not is told why and dropped, and the
+    // port waits on for the right one.
     let third = thread::spawn(move || {
         let mut stream = connect(port);
         stream.write_all(br#"{"actionCount": 3, "observationCount": 2}"#).unwrap();
+        let refusal = read_json(&mut stream);
+        let mut right = connect(port);
+        right
+            .write_all(br#"{"actionCount": 1, "observationCount": 2}{"observation": [7, 7]}"#)
+            .unwrap();
         thread::sleep(Duration::from_millis(200));
+        refusal
     });
     env.step(&[0.1], &mut obs, &mut []).unwrap(); // the second client hung up: truncated
-    let mismatch = error_text(env.reset(None, &mut obs));
-    assert!(mismatch.contains("differs from the first"), "{mismatch}");
-    third.join().unwrap();
+    env.reset(None, &mut obs).unwrap();
+    assert_eq!(obs, [7.0, 7.0]);
+    let refusal = third.join().unwrap();
+    assert!(refusal["error"].as_str().unwrap().contains("differs from the first"), "{refusal}");
 }
 
 #[test]
@@ -324,4 +339,231 @@ fn the_java_client_round_trips() {
         assert!(child.wait().unwrap().success());
     }
     std::fs::remove_dir_all(&classes).unwrap();
+}
+
+fn token_options(reconnect: bool) -> SocketOptions {
+    SocketOptions { token: Some("correct horse".into()), ..options(reconnect, 5000) }
+}
+
+/// Connects, sends `handshake` and returns the server's refusal (`{"error": ...}`), read before it closes.
+fn refused_with(port: u16, handshake: &[u8]) -> String {
+    let mut stream = connect(port);
+    stream.write_all(handshake).unwrap();
+    let refusal = read_json(&mut stream);
+    let mut rest = Vec::new();
+    stream.read_to_end(&mut rest).unwrap();
+    assert!(rest.is_empty(), "the server closes a refused connection");
+    refusal["error"].as_str().expect("an error message").to_string()
+}
+
+#[test]
+fn with_a_token_only_the_right_client_is_served_and_intruders_never_end_training() {
+    // Reconnect off: the strict setting, where any other handshake fault would end training.
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let missing = refused_with(port, br#"{"actionCount": 1, "observationCount": 2}"#);
+        assert!(missing.contains("no token"), "{missing}");
+        let wrong = refused_with(
+            port,
+            br#"{"actionCount": 1, "observationCount": 2, "token": "correct horsf"}"#,
+        );
+        assert!(wrong.contains("a wrong token"), "{wrong}");
+        let mut right = connect(port);
+        right
+            .write_all(br#"{"actionCount": 1, "observationCount": 2, "token": "correct horse"}{"observation": [1, 2]}"#)
+            .unwrap();
+        let action = read_json(&mut right);
+        assert_eq!(action["action"], serde_json::json!([0.5]));
+        // While the right client is attached (the server waits for its reply), an intruder, even one with
+        // the token, is refused at once.
+        let intruder = refused_with(
+            port,
+            br#"{"actionCount": 1, "observationCount": 2, "token": "correct horse"}"#,
+        );
+        assert!(intruder.contains("already has a client"), "{intruder}");
+        right
+            .write_all(
+                br#"{"observation": [3, 4], "reward": 1, "terminated": true, "truncated": false}"#,
+            )
+            .unwrap();
+        thread::sleep(Duration::from_millis(200));
+    });
+    let mut env = SocketEnv::accept(listener, port, &token_options(false)).unwrap();
+    let mut obs = [0.0f32; 2];
+    env.reset(None, &mut obs).unwrap();
+    assert_eq!(obs, [1.0, 2.0]);
+    let step = env.step(&[0.5], &mut obs, &mut []).unwrap();
+    assert!(step.terminated && obs == [3.0, 4.0]);
+    client.join().unwrap();
+}
+
+#[test]
+fn a_reconnecting_client_must_present_the_token_again() {
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let handshake = br#"{"actionCount": 1, "observationCount": 1, "token": "correct horse"}{"observation": [1]}"#;
+        connect(port).write_all(handshake).unwrap(); // and hangs up at once
+        thread::sleep(Duration::from_millis(100));
+        let tokenless = refused_with(port, br#"{"actionCount": 1, "observationCount": 1}"#);
+        assert!(tokenless.contains("no token"), "{tokenless}");
+        let mut back = connect(port);
+        back.write_all(handshake).unwrap();
+        thread::sleep(Duration::from_millis(200));
+    });
+    let mut env = SocketEnv::accept(listener, port, &token_options(true)).unwrap();
+    let mut obs = [0.0f32; 1];
+    env.reset(None, &mut obs).unwrap();
+    let step = env.step(&[0.0], &mut obs, &mut []).unwrap();
+    assert!(step.truncated && env.step_interrupted());
+    env.reset(None, &mut obs).unwrap();
+    assert_eq!(obs, [1.0]);
+    client.join().unwrap();
+}
+
+#[test]
+fn an_oversized_handshake_is_refused_before_anything_is_sized_from_it() {
+    let huge = br#"{"actionCount": 100000000, "observationCount": 100000000}"#;
+    // Reconnect off: the error ends the wait, naming the limit and the flag that raises it.
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let mut stream = connect(port);
+        stream.write_all(huge).unwrap();
+        thread::sleep(Duration::from_millis(200));
+    });
+    let started = std::time::Instant::now();
+    let error = error_text(SocketEnv::accept(listener, port, &options(false, 5000)));
+    assert!(started.elapsed() < Duration::from_secs(1), "{:?}", started.elapsed());
+    assert!(
+        error.contains("100000000 is over the limit of 1000000 values")
+            && error.contains("--socket-max-values"),
+        "{error}"
+    );
+    client.join().unwrap();
+
+    // Reconnect on: that client is told why and dropped; a port probe (connect, close) is logged; the next
+    // good client is served.
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let refusal = refused_with(port, huge);
+        assert!(refusal.contains("over the limit"), "{refusal}");
+        drop(connect(port)); // nc -z
+        thread::sleep(Duration::from_millis(100));
+        let mut good = connect(port);
+        good.write_all(br#"{"actionCount": 1, "observationCount": 1}{"observation": [9]}"#)
+            .unwrap();
+        thread::sleep(Duration::from_millis(200));
+    });
+    let mut env = SocketEnv::accept(listener, port, &options(true, 5000)).unwrap();
+    let mut obs = [0.0f32; 1];
+    env.reset(None, &mut obs).unwrap();
+    assert_eq!(obs, [9.0]);
+    client.join().unwrap();
+}
+
+/// Starts a client that sends a handshake of 2 observations, 1 action (binary framing if `binary`) and the
+/// first observation, reads the action and answers `reply`; returns the server's error for that step.
+fn step_error_for(binary: bool, extras: &'static str, reply: Vec<u8>) -> String {
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let mut stream = connect(port);
+        let handshake = match binary {
+            true => format!(
+                r#"{{"actionCount": 1, "observationCount": 2, "binaryVersion": 1{extras}}}"#
+            ),
+            false => format!(r#"{{"actionCount": 1, "observationCount": 2{extras}}}"#),
+        };
+        stream.write_all(handshake.as_bytes()).unwrap();
+        if binary {
+            let obs: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+            stream.write_all(&frame(1, &obs)).unwrap();
+            let mut action = [0u8; 9];
+            stream.read_exact(&mut action).unwrap();
+        } else {
+            stream.write_all(br#"{"observation": [1, 2]}"#).unwrap();
+            read_json(&mut stream);
+        }
+        stream.write_all(&reply).unwrap();
+        thread::sleep(Duration::from_millis(300));
+    });
+    let mut env = SocketEnv::accept(listener, port, &options(false, 2000)).unwrap();
+    let mut obs = [0.0f32; 2];
+    let mut info = vec![0.0f64; env.spec().info_names.len()];
+    env.reset(None, &mut obs).unwrap();
+    let message = error_text(env.step(&[0.0], &mut obs, &mut info));
+    client.join().unwrap();
+    message
+}
+
+#[test]
+fn values_finite_as_f64_but_not_as_f32_and_non_finite_extras_are_refused() {
+    let big_reward = step_error_for(
+        false,
+        "",
+        br#"{"observation": [1, 2], "reward": 1e39, "terminated": false, "truncated": false}"#
+            .to_vec(),
+    );
+    assert!(big_reward.contains("reward 1e39 ") && big_reward.contains("32-bit"), "{big_reward}");
+    let big_extra = step_error_for(
+        false,
+        r#", "extraValueNames": ["speed"]"#,
+        br#"{"observation": [1, 2], "reward": 0, "terminated": false, "truncated": false, "extraValues": [1e39]}"#.to_vec(),
+    );
+    assert!(big_extra.contains("extra value 0 (`speed`) is inf"), "{big_extra}");
+    // A binary step frame with a NaN extra value.
+    let mut payload: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+    payload.extend(0.5f64.to_le_bytes());
+    payload.extend([0, 0]);
+    payload.extend(f32::NAN.to_le_bytes());
+    let nan_extra = step_error_for(true, r#", "extraValueNames": ["speed"]"#, frame(3, &payload));
+    assert!(nan_extra.contains("extra value 0 (`speed`) is NaN"), "{nan_extra}");
+}
+
+#[test]
+fn a_binary_observation_frame_must_hold_whole_values() {
+    for extra in 1..4 {
+        let (listener, port) = free_listener();
+        let client = thread::spawn(move || {
+            let mut stream = connect(port);
+            stream
+                .write_all(br#"{"actionCount": 1, "observationCount": 2, "binaryVersion": 1}"#)
+                .unwrap();
+            stream.write_all(&frame(1, &vec![0u8; 8 + extra])).unwrap();
+            thread::sleep(Duration::from_millis(200));
+        });
+        let mut env = SocketEnv::accept(listener, port, &options(false, 2000)).unwrap();
+        let error = error_text(env.reset(None, &mut [0.0; 2]));
+        assert!(
+            error.contains(&format!("an observation frame of {} payload bytes", 8 + extra)),
+            "{error}"
+        );
+        client.join().unwrap();
+    }
+}
+
+#[test]
+fn copies_must_agree_on_their_extra_value_names() {
+    // Two consecutive free ports are not guaranteed; find a pair by trying.
+    let first = free_listener().1;
+    let port = (first..first + 200)
+        .find(|&p| {
+            TcpListener::bind(("127.0.0.1", p)).is_ok()
+                && TcpListener::bind(("127.0.0.1", p + 1)).is_ok()
+        })
+        .expect("two free consecutive ports");
+    let client = thread::spawn(move || {
+        let mut a = connect(port);
+        a.write_all(br#"{"actionCount": 1, "observationCount": 1, "extraValueNames": ["speed"]}"#)
+            .unwrap();
+        let mut b = connect(port + 1);
+        b.write_all(br#"{"actionCount": 1, "observationCount": 1, "extraValueNames": ["height"]}"#)
+            .unwrap();
+        thread::sleep(Duration::from_millis(300));
+    });
+    let options = SocketOptions { port, ..options(false, 2000) };
+    let error = error_text(envs::socket::make_socket_envs(&options, 0, 2));
+    assert!(
+        error.contains("must serve one env") && error.contains("speed") && error.contains("height"),
+        "{error}"
+    );
+    client.join().unwrap();
 }

@@ -11,7 +11,7 @@ use anyhow::Result;
 use config::{Config, Hyperparameters};
 use envs::checkpoint::{self, Checkpointed, NoExtras};
 use envs::normalization::ObservationNormalizer;
-use envs::replay_buffer::Batch;
+use envs::replay_buffer::{Batch, ReplayBuffer};
 use envs::run::{self, ActionBounds, Mode, Training};
 use envs::EnvSpec;
 use mpo::Agent;
@@ -55,6 +55,14 @@ fn train(config: &Config) -> Result<()> {
     let bounds = ActionBounds::of(&spec, ALGORITHM)?;
     run::check_batch_fits(hp.batch_size, hp.buffer_size)?;
     let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
+    // The replay ring and its discounts, checked against this machine's memory before anything is built.
+    let replay_bytes = ReplayBuffer::bytes_needed(hp.buffer_size as usize, obs_dim, action_dim)
+        + 4 * hp.buffer_size;
+    envs::memory::reserve(
+        "the replay buffer (--buffer-size)",
+        replay_bytes,
+        "lower --buffer-size",
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (mut agent, mut normalizer) = make_agent(config, &spec, &mut rng)?;
     let mut buffer = NStepReplayBuffer::new(hp.buffer_size as usize, obs_dim, action_dim);
@@ -113,6 +121,10 @@ fn train(config: &Config) -> Result<()> {
                 &observations[i * obs_dim..(i + 1) * obs_dim],
                 &policy_actions[i * action_dim..(i + 1) * action_dim],
             );
+            if step.interrupted[i] {
+                collector.end_before_interrupted_step(&mut buffer, obs);
+                continue;
+            }
             let next_obs = &step.next_observations[i * obs_dim..(i + 1) * obs_dim];
             collector.push(
                 &mut buffer,

@@ -110,25 +110,43 @@ impl NStepCollector {
         a.clear();
         a.extend_from_slice(action);
         self.pending.push_back((o, a, reward));
-        let complete = |pending: &std::collections::VecDeque<(Vec<f32>, Vec<f32>, f32)>| {
-            let mut sum = 0.0f32;
-            let mut discount = 1.0f32;
-            for (_, _, r) in pending {
-                sum += discount * r;
-                discount *= self.gamma;
-            }
-            (sum, if terminated { 0.0 } else { discount })
-        };
         if episode_ended {
-            while !self.pending.is_empty() {
-                let (sum, discount) = complete(&self.pending);
-                let (o, a, _) = self.pending.pop_front().expect("not empty");
-                buffer.push(&o, &a, sum, next_obs, discount);
-                self.spare.push((o, a));
-            }
+            self.store_all_pending(buffer, next_obs, terminated);
         } else if self.pending.len() == self.n {
-            let (sum, discount) = complete(&self.pending);
+            let (sum, discount) = self.discounted_sum(terminated);
             let (o, a, _) = self.pending.pop_front().expect("n pending");
+            buffer.push(&o, &a, sum, next_obs, discount);
+            self.spare.push((o, a));
+        }
+    }
+
+    /// The episode ended in a step that never happened (a socket client disconnected mid-step): the
+    /// pending transitions end, truncated, at `obs`, the last observation that was real, and the
+    /// interrupted step itself is not stored.
+    pub fn end_before_interrupted_step(&mut self, buffer: &mut NStepReplayBuffer, obs: &[f32]) {
+        self.store_all_pending(buffer, obs, false);
+    }
+
+    /// The pending rewards' discounted sum and the bootstrap discount (0 when the episode terminated).
+    fn discounted_sum(&self, terminated: bool) -> (f32, f32) {
+        let mut sum = 0.0f32;
+        let mut discount = 1.0f32;
+        for (_, _, r) in &self.pending {
+            sum += discount * r;
+            discount *= self.gamma;
+        }
+        (sum, if terminated { 0.0 } else { discount })
+    }
+
+    fn store_all_pending(
+        &mut self,
+        buffer: &mut NStepReplayBuffer,
+        next_obs: &[f32],
+        terminated: bool,
+    ) {
+        while !self.pending.is_empty() {
+            let (sum, discount) = self.discounted_sum(terminated);
+            let (o, a, _) = self.pending.pop_front().expect("not empty");
             buffer.push(&o, &a, sum, next_obs, discount);
             self.spare.push((o, a));
         }
@@ -184,5 +202,25 @@ mod tests {
         assert_eq!(get("rewards"), [1.0 + 1.0 + 1.0, 2.0 + 2.0 + 2.0, 4.0 + 4.0, 8.0, 16.0]);
         assert_eq!(get("next_observations"), [3.0, 4.0, 4.0, 4.0, 11.0]);
         assert_eq!(buffer.stored_discounts(), [0.125, 0.125, 0.25, 0.5, 0.0]);
+    }
+
+    /// A disconnect mid-step: the two pending steps end, truncated, at the last real observation, and the
+    /// interrupted step leaves nothing behind.
+    #[test]
+    fn an_interrupted_step_ends_the_pending_transitions_without_itself() {
+        let mut buffer = NStepReplayBuffer::new(100, 1, 1);
+        let mut collector = NStepCollector::new(3, 0.5, 1);
+        collector.push(&mut buffer, (&[0.0], &[0.0], 1.0), &[1.0], false, false);
+        collector.push(&mut buffer, (&[1.0], &[0.0], 2.0), &[2.0], false, false);
+        collector.end_before_interrupted_step(&mut buffer, &[2.0]);
+        let arrays = buffer.ring.to_arrays();
+        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_vec();
+        assert_eq!(get("observations"), [0.0, 1.0]);
+        assert_eq!(get("rewards"), [1.0 + 1.0, 2.0]);
+        assert_eq!(get("next_observations"), [2.0, 2.0]);
+        assert_eq!(buffer.stored_discounts(), [0.25, 0.5]);
+        // The next episode starts clean.
+        collector.push(&mut buffer, (&[5.0], &[0.0], 4.0), &[6.0], true, true);
+        assert_eq!(buffer.len(), 3);
     }
 }

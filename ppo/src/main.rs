@@ -51,7 +51,7 @@ fn train(config: &Config) -> Result<()> {
     let resumed = env.resume(config.runner.resume.as_deref(), &mut agent, &mut rng)?;
     let mut nr_iterations = resumed.as_ref().map_or(0, |r| r.state.extras.nr_iterations);
     let mut training = Training::open(ALGORITHM, config, hp, &env.spec, resumed.as_ref())?;
-    let mut buffer = env.rollout_buffer(hp.nr_steps);
+    let mut buffer = env.rollout_buffer(hp.nr_steps)?;
     env.reset()?;
     while training.running() {
         let iteration_start = training.global_step();

@@ -50,15 +50,15 @@ pub fn run_envs(args: &[&str]) -> Output {
 /// column name -> the column's cells, one per logged row.
 pub fn progress(runs: &std::path::Path) -> std::collections::BTreeMap<String, Vec<String>> {
     let path = runs.join("placeholder/placeholder/run/progress.csv");
-    let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
-    let mut lines = text.lines();
+    let mut reader =
+        csv::Reader::from_path(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     let header: Vec<String> =
-        lines.next().expect("a header row").split(',').map(String::from).collect();
+        reader.headers().expect("a header row").iter().map(String::from).collect();
     let mut columns: std::collections::BTreeMap<String, Vec<String>> =
         header.iter().map(|h| (h.clone(), Vec::new())).collect();
-    for line in lines {
-        for (name, cell) in header.iter().zip(line.split(',')) {
+    for record in reader.records() {
+        let record = record.unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+        for (name, cell) in header.iter().zip(record.iter()) {
             columns.get_mut(name).expect("a header name").push(cell.to_string());
         }
     }

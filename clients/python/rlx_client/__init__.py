@@ -12,15 +12,20 @@ Standard library only. The training process is the server; this client connects,
         if terminated or truncated:
             client.send_observation(first_observation_of_the_next_episode)
 
-`binary=True` switches to the length-prefixed binary frames (faster for long observations).
+`binary=True` switches to the length-prefixed binary frames (faster for long observations). `token` is the
+shared secret of a server started with RLX_SOCKET_TOKEN (or --socket-token); by default the client reads the same
+environment variable. A server that refuses the connection (wrong token, a handshake over its limits, a port that
+already has a client) says why, and the next receive raises `RefusedError` with its reason.
 """
 
 import json
+import os
 import socket
 import struct
 import time
 
 BINARY_VERSION = 1
+TOKEN_VARIABLE = "RLX_SOCKET_TOKEN"
 KIND_OBSERVATION, KIND_ACTION, KIND_STEP = 1, 2, 3
 
 
@@ -28,9 +33,13 @@ class ProtocolError(Exception):
     pass
 
 
+class RefusedError(ConnectionError):
+    """The server refused this client; the message is the server's reason."""
+
+
 class RlxClient:
     def __init__(self, host="localhost", port=5555, action_count=1, observation_count=1, binary=False,
-                 extra_value_names=(), connect_timeout=60.0):
+                 extra_value_names=(), connect_timeout=60.0, token=None):
         self.action_count, self.observation_count = action_count, observation_count
         self.binary, self.extra_value_names = binary, list(extra_value_names)
         # The server may not listen yet (it binds as the training starts): retry until connect_timeout.
@@ -51,6 +60,9 @@ class RlxClient:
             handshake["extraValueNames"] = self.extra_value_names
         if binary:
             handshake["binaryVersion"] = BINARY_VERSION
+        token = token if token is not None else os.environ.get(TOKEN_VARIABLE)
+        if token:
+            handshake["token"] = token
         self.sock.sendall(json.dumps(handshake).encode())
 
     def close(self):
@@ -84,13 +96,23 @@ class RlxClient:
             self.sock.sendall(json.dumps(message, allow_nan=False).encode())
 
     def receive_action(self):
-        if self.binary:
+        if self.binary and not self._refusal_pending():
             kind, payload = self._receive_frame()
             if kind != KIND_ACTION:
                 raise ProtocolError(f"expected an action frame, got kind {kind}")
             return list(struct.unpack(f"<{len(payload) // 4}f", payload))
         message = self._receive_json()
+        if "error" in message:
+            raise RefusedError(message["error"])
         return [float(v) for v in message["action"]]
+
+    def _refusal_pending(self):
+        """A refusal is JSON even in binary mode (it comes before framing starts). An action frame's length
+        prefix starts with the bytes `{"e` only for a frame of 6.6 MB or more (1.6M actions, over any server's
+        limit), so the first three bytes tell them apart."""
+        while len(self.buffer) < 3:
+            self._read_more()
+        return self.buffer[:3] == b'{"e'
 
     def _send_frame(self, kind, payload):
         self.sock.sendall(struct.pack("<IB", len(payload) + 1, kind) + payload)

@@ -8,19 +8,24 @@ itself (rlx_client.RlxClient) needs only the standard library.
 """
 
 import argparse
+import sys
 import threading
 
-from . import RlxClient
+from . import RefusedError, RlxClient
 
 
-def serve(env_id, host, port, seed, binary, episodes):
+# Ports whose server refused their client (each copy runs on its own thread).
+REFUSED = []
+
+
+def serve(env_id, host, port, seed, binary, episodes, token):
     import gymnasium as gym
     import numpy as np
 
     env = gym.make(env_id)
     low, high = env.action_space.low, env.action_space.high
     client = RlxClient(host, port, action_count=int(np.prod(env.action_space.shape)),
-                       observation_count=int(np.prod(env.observation_space.shape)), binary=binary)
+                       observation_count=int(np.prod(env.observation_space.shape)), binary=binary, token=token)
     observation, _ = env.reset(seed=seed)
     client.send_observation(observation.ravel())
     finished = 0
@@ -34,6 +39,9 @@ def serve(env_id, host, port, seed, binary, episodes):
                 finished += 1
                 observation, _ = env.reset()
                 client.send_observation(observation.ravel())
+    except RefusedError as refusal:
+        print(f"rlx_client: the server on port {port} refused this client: {refusal}", file=sys.stderr)
+        REFUSED.append(port)
     except ConnectionError:
         pass  # training ended: the server closed the connection
     finally:
@@ -49,13 +57,17 @@ def main():
     parser.add_argument("--nr-envs", type=int, default=1)
     parser.add_argument("--binary", action="store_true", help="use the binary frames instead of JSON")
     parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes per copy")
+    parser.add_argument("--token", default=None,
+                        help="the server's shared secret (default: the RLX_SOCKET_TOKEN environment variable)")
     args = parser.parse_args()
     threads = [threading.Thread(target=serve, args=(args.env, args.host, args.port + i, args.seed + i, args.binary,
-                                                    args.episodes)) for i in range(args.nr_envs)]
+                                                    args.episodes, args.token)) for i in range(args.nr_envs)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
+    if REFUSED:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

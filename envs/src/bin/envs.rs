@@ -110,6 +110,8 @@ fn run(cli: Cli) -> Result<()> {
                 port,
                 reconnect: false,
                 step_timeout: 60.0,
+                socket_max_values: envs::socket::DEFAULT_MAX_VALUES as u64,
+                socket_token: None,
             };
             bench(&args, steps, seed)
         }

@@ -1,4 +1,6 @@
-//! `progress.csv`: one row per log step, one column per metric.
+//! `progress.csv`: one row per log step, one column per metric, written and read with the `csv` crate (so
+//! a metric name with a comma or a quote, such as a socket client's `extraValueNames`, is quoted per RFC 4180
+//! and never shifts a column).
 //!
 //! Metrics can first appear late (evaluation returns, the first finished episode). When one does, the file
 //! is rewritten with the wider header; otherwise rows are appended, so a crash loses nothing already logged.
@@ -6,7 +8,6 @@
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 pub struct CsvLog {
@@ -29,36 +30,43 @@ impl CsvLog {
     /// Continues an existing `progress.csv`, dropping rows after `global_step` (a resumed run logs them
     /// again from its checkpoint) and rewriting the file so it holds exactly what is kept.
     pub fn resume(path: &Path, global_step: u64) -> Result<CsvLog> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut lines = text.lines();
-        let columns: Vec<String> = match lines.next() {
-            Some(header) if header.starts_with("global_step") => {
-                header.split(',').map(String::from).collect()
+        let context = || format!("reading {}", path.display());
+        let mut reader = csv::ReaderBuilder::new()
+            .has_headers(false)
+            .flexible(true)
+            .from_path(path)
+            .with_context(context)?;
+        let mut records = reader.records();
+        let columns: Vec<String> = match records.next().transpose().with_context(context)? {
+            Some(header) if header.get(0) == Some("global_step") => {
+                header.iter().map(String::from).collect()
             }
             _ => vec!["global_step".into()],
         };
-        let rows: Vec<Vec<String>> = lines
-            .map(|line| line.split(',').map(String::from).collect::<Vec<_>>())
-            .filter(|row| {
-                row.first().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= global_step)
-            })
-            .collect();
+        let mut rows = Vec::new();
+        for record in records {
+            let row: Vec<String> = record.with_context(context)?.iter().map(String::from).collect();
+            if row.first().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= global_step) {
+                rows.push(row);
+            }
+        }
         let log = CsvLog { path: path.to_path_buf(), columns, rows };
         log.rewrite()?;
         Ok(log)
     }
 
     fn rewrite(&self) -> Result<()> {
-        let mut text = self.columns.join(",") + "\n";
+        let context = || format!("writing {}", self.path.display());
+        let mut writer =
+            csv::WriterBuilder::new().flexible(true).from_path(&self.path).with_context(context)?;
+        writer.write_record(&self.columns).with_context(context)?;
         for row in &self.rows {
             // Rows from before a column existed are shorter: pad them.
-            let padded: Vec<&str> = (0..self.columns.len())
-                .map(|i| row.get(i).map(String::as_str).unwrap_or(""))
-                .collect();
-            text += &(padded.join(",") + "\n");
+            let padded =
+                (0..self.columns.len()).map(|i| row.get(i).map(String::as_str).unwrap_or(""));
+            writer.write_record(padded).with_context(context)?;
         }
-        std::fs::write(&self.path, text).with_context(|| format!("writing {}", self.path.display()))
+        writer.flush().with_context(context)
     }
 
     pub fn write_row(&mut self, step: u64, metrics: &BTreeMap<String, f64>) -> Result<()> {
@@ -78,11 +86,43 @@ impl CsvLog {
         if widened || self.rows.len() == 1 {
             return self.rewrite();
         }
-        let line = self.rows.last().map(|r| r.join(",")).unwrap_or_default() + "\n";
-        OpenOptions::new()
-            .append(true)
-            .open(&self.path)
-            .and_then(|mut f| f.write_all(line.as_bytes()))
-            .with_context(|| format!("writing {}", self.path.display()))
+        let context = || format!("writing {}", self.path.display());
+        let file = OpenOptions::new().append(true).open(&self.path).with_context(context)?;
+        let mut writer = csv::WriterBuilder::new().flexible(true).from_writer(file);
+        writer.write_record(self.rows.last().expect("just pushed")).with_context(context)?;
+        writer.flush().with_context(context)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_with_commas_and_quotes_keep_their_columns_through_a_resume() {
+        let dir = std::env::temp_dir().join(format!("rlx-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("progress.csv");
+        let mut log = CsvLog::create(&path).unwrap();
+        let tricky = "env_info/a,b \"quoted\"";
+        let metrics = |v: f64| BTreeMap::from([(tricky.to_string(), v), ("z".to_string(), -v)]);
+        log.write_row(1000, &metrics(1.5)).unwrap();
+        log.write_row(2000, &metrics(2.5)).unwrap();
+        log.write_row(3000, &metrics(3.5)).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with("global_step,\"env_info/a,b \"\"quoted\"\"\",z\n"), "{text}");
+        assert!(text.ends_with("2000,2.5,-2.5\n3000,3.5,-3.5\n"), "{text}");
+
+        // A resume at step 2000 keeps two rows, with the tricky header whole, and appends after them.
+        let mut log = CsvLog::resume(&path, 2000).unwrap();
+        assert_eq!(log.columns, ["global_step", tricky, "z"]);
+        assert_eq!(log.rows.len(), 2);
+        log.write_row(3000, &metrics(4.5)).unwrap();
+        let mut reader = csv::Reader::from_path(&path).unwrap();
+        assert_eq!(reader.headers().unwrap().len(), 3);
+        let cells: Vec<Vec<String>> =
+            reader.records().map(|r| r.unwrap().iter().map(String::from).collect()).collect();
+        assert_eq!(cells[2], ["3000", "4.5", "-4.5"]);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

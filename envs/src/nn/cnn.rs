@@ -22,6 +22,7 @@ impl Conv {
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<Conv> {
         let device = Device::Cpu;
+        crate::nn::linear::check_layer_fits(inputs * kernel * kernel, outputs)?;
         let weight = init::orthogonal_matrix(outputs, inputs * kernel * kernel, gain, rng);
         Ok(Conv {
             weight: Var::from_tensor(&Tensor::from_vec(

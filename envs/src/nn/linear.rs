@@ -126,6 +126,20 @@ pub struct Linear {
     pub bias: Var,
 }
 
+/// Refuses a layer whose weights, with their gradient and Adam's two moments, do not fit in memory (an
+/// env with a million observations and a wide first layer), before its initialisation allocates them.
+pub(crate) fn check_layer_fits(inputs: usize, outputs: usize) -> candle_core::Result<()> {
+    let bytes = 4 * 4 * (inputs as u64 + 1) * outputs as u64;
+    crate::memory::check(
+        &format!(
+            "a network layer of {inputs} x {outputs} weights (with its gradient and Adam moments)"
+        ),
+        bytes,
+        "lower --nr-hidden-units, or give the env fewer observations",
+    )
+    .map_err(|e| candle_core::Error::Msg(e.to_string()))
+}
+
 impl Linear {
     /// PyTorch's `nn.Linear` default: weight and bias ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)), weights drawn
     /// first, so returns are comparable with SB3 (candle-nn's Kaiming-normal weights are 2.45x larger).
@@ -134,6 +148,7 @@ impl Linear {
         outputs: usize,
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<Linear> {
+        check_layer_fits(inputs, outputs)?;
         let weight = init::pytorch_uniform(inputs, inputs * outputs, rng);
         let bias = init::pytorch_uniform(inputs, outputs, rng);
         Linear::from_values(weight, bias, inputs, outputs)
@@ -147,6 +162,7 @@ impl Linear {
         gain: f64,
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<Linear> {
+        check_layer_fits(inputs, outputs)?;
         let weight = init::orthogonal_matrix(inputs, outputs, gain, rng);
         Linear::from_values(weight, vec![0.0; outputs], inputs, outputs)
     }
@@ -159,6 +175,7 @@ impl Linear {
         scale: f64,
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<Linear> {
+        check_layer_fits(inputs, outputs)?;
         let weight = init::variance_scaling_uniform(inputs, inputs * outputs, scale, rng);
         Linear::from_values(weight, vec![0.0; outputs], inputs, outputs)
     }

@@ -109,6 +109,11 @@ where
         Err(error) => exit_with_suggestion::<C>(error),
     };
     let config = C::from_arg_matches(&matches)?;
+    // The socket token is never serialised (it must not reach config.json), so the merged configuration
+    // below loses it: hand a `--socket-token` on to the socket env through its environment variable.
+    if let Ok(Some(token)) = matches.try_get_one::<String>("socket_token") {
+        std::env::set_var(crate::socket::TOKEN_VARIABLE, token);
+    }
     let given = |key: &str| matches.value_source(key) == Some(ValueSource::CommandLine);
     let hyperparameters: Vec<String> = H::augment_args(clap::Command::new("hyperparameters"))
         .get_arguments()

@@ -40,6 +40,11 @@ impl OffPolicyEnv {
         check_batch_fits(batch_size, buffer_size)?;
         let (obs_dim, action_dim, nr_envs) =
             (spec.observation_space.flat_dim(), spec.action_space.flat_dim(), vec_env.nr_envs());
+        crate::memory::reserve(
+            &format!("the replay buffer (--buffer-size {buffer_size} of {obs_dim} observations and {action_dim} actions)"),
+            ReplayBuffer::bytes_needed(buffer_size as usize, obs_dim, action_dim),
+            "lower --buffer-size",
+        )?;
         Ok(OffPolicyEnv {
             buffer: ReplayBuffer::new(buffer_size as usize, obs_dim, action_dim),
             observations: vec![0.0; nr_envs * obs_dim],

@@ -125,14 +125,20 @@ impl OnPolicyEnv {
     }
 
     /// A rollout of `nr_steps` vector steps of these copies.
-    pub fn rollout_buffer(&self, nr_steps: u64) -> RolloutBuffer {
-        let obs_dim = self.spec.observation_space.flat_dim();
-        RolloutBuffer::new(
-            nr_steps as usize,
+    pub fn rollout_buffer(&self, nr_steps: u64) -> Result<RolloutBuffer> {
+        let (obs_dim, nr_envs, width) = (
+            self.spec.observation_space.flat_dim(),
             self.vec_env.nr_envs(),
-            obs_dim,
             self.action_space.width(),
-        )
+        );
+        // Observations, actions and nine per-step columns (log-probs, values, rewards, advantages, ...).
+        let bytes = nr_steps * nr_envs as u64 * (obs_dim + width + 9) as u64 * 4;
+        crate::memory::reserve(
+            &format!("the rollout buffer (--nr-steps {nr_steps} x --nr-envs {nr_envs} of {obs_dim} observations)"),
+            bytes,
+            "lower --nr-steps or --nr-envs",
+        )?;
+        Ok(RolloutBuffer::new(nr_steps as usize, nr_envs, obs_dim, width))
     }
 
     /// Fills `buffer` with a rollout: each vector step, `act` chooses for every copy's observation (one
@@ -195,9 +201,17 @@ impl OnPolicyEnv {
         let (t, nr_envs, obs_dim) =
             (buffer.len, self.rewards.len(), self.spec.observation_space.flat_dim());
         buffer.push_outcome(&self.rewards, &step.terminated, &step.truncated);
+        // A rollout has a slot per step, so an interrupted step (a socket client's disconnect: no
+        // transition happened) stays, made neutral: its reward is its own value estimate and it bootstraps
+        // from nothing, so its TD error, advantage and value loss are zero.
+        for i in (0..nr_envs).filter(|&i| step.interrupted[i]) {
+            buffer.rewards[t * nr_envs + i] = buffer.values[t * nr_envs + i];
+        }
         self.truncated_rows.clear();
         self.final_observations.clear();
-        for i in (0..nr_envs).filter(|&i| step.truncated[i] && !step.terminated[i]) {
+        for i in (0..nr_envs)
+            .filter(|&i| step.truncated[i] && !step.terminated[i] && !step.interrupted[i])
+        {
             self.truncated_rows.push(i);
             self.final_observations
                 .extend_from_slice(&step.next_observations[i * obs_dim..(i + 1) * obs_dim]);

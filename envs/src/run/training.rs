@@ -8,7 +8,7 @@ use crate::logging::{log_line, Logger, RunArgs};
 use crate::nn::Adam;
 use crate::replay_buffer::ReplayBuffer;
 use crate::{Env, EnvArgs, EnvSpec, VecStep};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use serde_json::Value;
@@ -88,6 +88,24 @@ impl Training {
             true => Some(env.make_one(number("nr_envs", 1) as usize)?),
             false => None,
         };
+        // A socket evaluation copy is served by its own client, which could describe another env.
+        if let Some(evaluation) = &evaluation_env {
+            let other = evaluation.spec();
+            if other.observation_space != spec.observation_space
+                || other.action_space != spec.action_space
+                || other.info_names != spec.info_names
+            {
+                bail!(
+                    "the evaluation copy serves another env than the training copies: {} observations, {} actions, extra values {:?} against {}, {}, {:?}",
+                    other.observation_space.flat_dim(),
+                    other.action_space.flat_dim(),
+                    other.info_names,
+                    spec.observation_space.flat_dim(),
+                    spec.action_space.flat_dim(),
+                    spec.info_names
+                );
+            }
+        }
         Ok(Training {
             counters,
             models: logger.run_dir().join("models"),
