@@ -37,6 +37,13 @@ public final class RlxClient implements AutoCloseable {
     private final int observationCount;
     private final ByteArrayOutputStream pending = new ByteArrayOutputStream();
 
+    /** The server refused this client (a wrong token, a handshake over its limits, a busy port). */
+    public static final class RefusedException extends IOException {
+        RefusedException(String serverMessage) {
+            super("the server refused this client: " + serverMessage);
+        }
+    }
+
     /** The environment variable that holds a server's shared secret (see envs/PROTOCOL.md, "Tokens"). */
     public static final String TOKEN_VARIABLE = "RLX_SOCKET_TOKEN";
 
@@ -100,7 +107,7 @@ public final class RlxClient implements AutoCloseable {
         }
         String message = readJsonObject();
         if (message.contains("\"error\"") && !message.contains("\"action\""))
-            throw new IOException("the server refused this client: " + message);
+            throw new RefusedException(message);
         int key = message.indexOf("\"action\"");
         int open = message.indexOf('[', key), close = message.indexOf(']', open);
         if (key < 0 || open < 0 || close < 0) throw new IOException("no action array in " + message);
@@ -243,6 +250,9 @@ public final class RlxClient implements AutoCloseable {
                     client.sendObservation(new double[] {0, 0});
                 }
             }
+        } catch (RefusedException refused) {
+            System.err.println("RlxClient: " + refused.getMessage());
+            System.exit(1);
         } catch (IOException closed) {
             // training ended: the server closed the connection
         }

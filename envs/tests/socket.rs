@@ -310,16 +310,36 @@ fn the_java_client_round_trips() {
         .status()
         .expect("javac runs (scripts/setup installs a JDK)");
     assert!(compiled.success(), "javac failed on {source}");
-    for binary in [false, true] {
-        let (listener, port) = free_listener();
+    let java = |port: u16, binary: bool, token: Option<&str>| {
         let mut java = std::process::Command::new("java");
         java.args(["-cp", classes.to_str().unwrap(), "RlxClient", "--demo", "--host", "127.0.0.1"])
-            .args(["--port", &port.to_string()]);
+            .args(["--port", &port.to_string()])
+            .env_remove("RLX_SOCKET_TOKEN")
+            .stderr(std::process::Stdio::piped());
         if binary {
             java.arg("--binary");
         }
-        let mut child = java.spawn().unwrap();
-        let mut env = SocketEnv::accept(listener, port, &options(false, 20_000)).unwrap();
+        if let Some(token) = token {
+            java.args(["--token", token]);
+        }
+        java.spawn().unwrap()
+    };
+    // JSON, binary, and JSON against a server with a token, with an intruder that has a wrong one.
+    for (binary, token) in [(false, None), (true, None), (false, Some("correct horse"))] {
+        let (listener, port) = free_listener();
+        let intruder = token.map(|_| java(port, false, Some("wrong")));
+        let mut child = java(port, binary, token);
+        let options = SocketOptions { token: token.map(String::from), ..options(false, 20_000) };
+        let mut env = SocketEnv::accept(listener, port, &options).unwrap();
+        if let Some(intruder) = intruder {
+            let output = intruder.wait_with_output().unwrap();
+            let stderr = String::from_utf8_lossy(&output.stderr);
+            assert!(
+                !output.status.success() && stderr.contains("refused this client"),
+                "{:?} {stderr}",
+                output.status
+            );
+        }
         let mut obs = [0.0f32; 2];
         env.reset(None, &mut obs).unwrap();
         assert_eq!(obs, [0.0, 0.0]);

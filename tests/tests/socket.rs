@@ -17,15 +17,23 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     let root = workspace_root();
     let python = root.join(".venv/bin/python");
     assert!(python.exists(), "run scripts/setup first (it makes .venv)");
-    let mut client = Command::new(&python)
-        .args(["-m", "rlx_client", "--env", "Pendulum-v1", "--seed", "1"])
-        .args(["--host", "127.0.0.1", "--port", &port])
-        .current_dir(root.join("clients/python"))
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("starting the Python client");
+    // The server needs a token (from the environment, as PROTOCOL.md advises); the client has it, and an
+    // intruder with a wrong one is refused without disturbing training.
+    let client_with = |token: &str| {
+        Command::new(&python)
+            .args(["-m", "rlx_client", "--env", "Pendulum-v1", "--seed", "1"])
+            .args(["--host", "127.0.0.1", "--port", &port, "--token", token])
+            .current_dir(root.join("clients/python"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("starting the Python client")
+    };
+    let intruder = client_with("guessed");
+    let mut client = client_with("s3cret-for-this-test");
     // The native test's settings (tests/tests/sac.rs): 15k steps, 64 units, a log row every 1000 steps.
     let output = Command::new(binary("sac", "sac"))
+        .env("RLX_SOCKET_TOKEN", "s3cret-for-this-test")
         .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port])
         .args(["--total-timesteps", "15000", "--nr-hidden-units", "64"])
         .args(["--logging-frequency", "1000", "--seed", "1"])
@@ -37,6 +45,19 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     assert!(stdout.contains(&format!("waiting for client on port {port}")), "{stdout}");
     // sac's exit closes the connection, and the client exits on its own.
     assert!(client.wait().unwrap().success());
+    let intruder = intruder.wait_with_output().unwrap();
+    let intruder_said = String::from_utf8_lossy(&intruder.stderr);
+    assert!(
+        !intruder.status.success() && intruder_said.contains("refused this client"),
+        "{intruder_said}"
+    );
+    assert!(stdout.contains("refused the connection"), "{stdout}");
+    let config =
+        std::fs::read_to_string(runs.join("placeholder/placeholder/run/config.json")).unwrap();
+    assert!(
+        !config.contains("s3cret") && !config.contains("socket_token"),
+        "the token stays out of config.json"
+    );
 
     let mean = last_10_pendulum_episodes(&runs);
     assert!(mean >= -250.0, "mean of the last 10 episodes {mean} < -250");
@@ -116,4 +137,101 @@ fn a_malformed_reply_stops_training_with_the_port_named_and_the_model_saved() {
     assert_eq!(state["global_step"], 1500);
     assert_eq!(state["nr_updates"], 500);
     std::fs::remove_dir_all(&runs).unwrap();
+}
+
+/// The peak resident memory of a running process, in bytes (Linux's VmHWM).
+fn peak_rss(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmHWM in /proc/PID/status");
+    kib * 1024
+}
+
+/// Connects to `port` (retrying while the trainer starts), sends `handshake` and returns what the server
+/// answered before it closed the connection.
+fn answer_to(port: u16, handshake: &[u8]) -> String {
+    use std::io::{Read, Write};
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let mut stream = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(stream) => break stream,
+            Err(_) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            Err(e) => panic!("connecting: {e}"),
+        }
+    };
+    stream.write_all(handshake).unwrap();
+    let mut answer = String::new();
+    let _ = stream.read_to_string(&mut answer);
+    answer
+}
+
+const HUGE_HANDSHAKE: &[u8] = br#"{"actionCount": 100000000, "observationCount": 100000000}"#;
+
+#[test]
+fn an_oversized_handshake_is_refused_within_a_second_and_memory_stays_small() {
+    // With --reconnect false, training ends with the error that names the limit.
+    let port = free_port();
+    let sac = Command::new(binary("sac", "sac"))
+        .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
+        .args(["--reconnect", "false", "--runs-dir", "/nonexistent-never-written"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let answer = answer_to(port, HUGE_HANDSHAKE);
+    let sent = std::time::Instant::now();
+    let output = sac.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(sent.elapsed() < std::time::Duration::from_secs(1), "{:?}", sent.elapsed());
+    assert!(answer.contains("over the limit of 1000000 values"), "{answer}");
+    assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("`actionCount` 100000000 is over the limit of 1000000 values (--socket-max-values raises it)"),
+        "{stderr}"
+    );
+
+    // With reconnect on (the default), the port drops that client and waits for another, holding only a
+    // few MB.
+    let port = free_port();
+    let mut sac = Command::new(binary("sac", "sac"))
+        .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
+        .args(["--runs-dir", "/nonexistent-never-written"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let answer = answer_to(port, HUGE_HANDSHAKE);
+    assert!(answer.contains("over the limit"), "{answer}");
+    let again = answer_to(port, br#"{"actionCount": 1, "observationCount": 100000000}"#);
+    assert!(again.contains("`observationCount` 100000000"), "{again}");
+    let peak = peak_rss(sac.id());
+    assert!(sac.try_wait().unwrap().is_none(), "still waiting for a client");
+    sac.kill().unwrap();
+    let output = sac.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("waiting for another client"), "{stdout}");
+    assert!(peak < 200 << 20, "peak RSS {} MB while refusing", peak >> 20);
+}
+
+#[test]
+fn a_replay_buffer_too_big_for_the_machine_is_refused_at_once() {
+    let started = std::time::Instant::now();
+    let output = Command::new(binary("sac", "sac"))
+        .args(["--env", "pendulum", "--buffer-size", "100000000000"])
+        .args(["--runs-dir", "/nonexistent-never-written"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(started.elapsed() < std::time::Duration::from_secs(5), "{:?}", started.elapsed());
+    assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("the replay buffer (--buffer-size 100000000000 of 3 observations and 1 actions) needs about 3600.00 GB")
+            && stderr.contains("lower --buffer-size"),
+        "{stderr}"
+    );
 }

@@ -117,9 +117,10 @@ enum Slot {
     Attached(TcpStream),
 }
 
-/// A copy's listening port. A thread accepts every connection as it arrives: while the port is free it
-/// hands it to the env copy (one at a time); otherwise it refuses it at once with a logged reason, so no
-/// connection waits in the backlog to take over the port after a disconnect.
+/// A copy's listening port. A thread accepts every connection as it arrives: while the port has no client
+/// it hands it to the env copy, which takes them one at a time; once a client is attached, every other
+/// connection is refused at once with a logged reason, so none waits to take over the port after a
+/// disconnect.
 struct Port {
     port: u16,
     incoming: Receiver<(TcpStream, SocketAddr)>,
@@ -149,9 +150,10 @@ impl Port {
                         }
                     };
                     let mut slot = thread_slot.lock().unwrap_or_else(|e| e.into_inner());
+                    // While a handshake runs, later connections queue behind it: if it fails, the next one
+                    // gets its turn; if it succeeds, the env copy refuses the queue (see `attach`).
                     let busy = match &*slot {
-                        Slot::Free => None,
-                        Slot::Handshaking => Some("another client is in its handshake"),
+                        Slot::Free | Slot::Handshaking => None,
                         Slot::Attached(client) if peer_has_gone(client) => None,
                         Slot::Attached(_) => Some("the port already has a client"),
                     };
@@ -175,6 +177,25 @@ impl Port {
 
     fn set(&self, slot: Slot) {
         *self.slot.lock().unwrap_or_else(|e| e.into_inner()) = slot;
+    }
+
+    /// Marks `client` as the port's client and refuses every connection that queued during its
+    /// handshake (under the slot's lock, so none slips in between).
+    fn attach(&self, client: TcpStream) {
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        *slot = Slot::Attached(client);
+        while let Ok((stream, peer)) = self.incoming.try_recv() {
+            refuse(stream, self.port, peer, "the port already has a client");
+        }
+    }
+
+    /// The next connection still waiting after a failed handshake, or the next to arrive.
+    fn next_connection(&self) -> Result<(TcpStream, SocketAddr)> {
+        let next = self.incoming.recv().with_context(|| {
+            format!("socket env on port {}: the acceptor thread stopped", self.port)
+        })?;
+        self.set(Slot::Handshaking);
+        Ok(next)
     }
 
     /// The attached client has gone: the port is free again unless the acceptor already handed a new
@@ -217,12 +238,37 @@ fn peer_has_gone(stream: &TcpStream) -> bool {
 }
 
 /// Tells a connection why it is refused (`{"error": ...}`, which the reference clients print) and closes
-/// it; the reason is logged.
+/// it; the reason is logged. Closing a socket with unread bytes (the client's handshake, its first
+/// observation) makes the kernel send a reset that can destroy the reason before the client reads it, so
+/// the connection is half-closed and its bytes read away for a moment first, on a short-lived thread (at
+/// most a few at a time: under a flood of connections the rest are just closed).
 fn refuse(mut stream: TcpStream, port: u16, peer: SocketAddr, reason: &str) {
+    static CLOSING: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     log_line(&format!("socket env on port {port}: refused the connection from {peer}: {reason}"));
+    stream.set_nonblocking(false).ok();
     stream.set_write_timeout(Some(Duration::from_secs(1))).ok();
     let _ = stream.write_all(json!({ "error": reason }).to_string().as_bytes());
-    let _ = stream.shutdown(std::net::Shutdown::Both);
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    if CLOSING.fetch_add(1, Ordering::Relaxed) >= 8 {
+        CLOSING.fetch_sub(1, Ordering::Relaxed);
+        return;
+    }
+    let drained = std::thread::Builder::new().name("socket-refuse".into()).spawn(move || {
+        use std::io::Read;
+        stream.set_read_timeout(Some(Duration::from_millis(200))).ok();
+        let mut sink = [0u8; 4096];
+        let mut left = 1 << 20;
+        while left > 0 {
+            match stream.read(&mut sink) {
+                Ok(n) if n > 0 => left -= n.min(left),
+                _ => break,
+            }
+        }
+        CLOSING.fetch_sub(1, Ordering::Relaxed);
+    });
+    if drained.is_err() {
+        CLOSING.fetch_sub(1, Ordering::Relaxed);
+    }
 }
 
 /// One env copy served by a client over TCP.
@@ -394,16 +440,13 @@ fn wait_for_client(
         if expected.is_some() { " to reconnect" } else { "" }
     ));
     loop {
-        let (stream, peer) = port
-            .incoming
-            .recv()
-            .with_context(|| format!("socket env on port {number}: the acceptor thread stopped"))?;
+        let (stream, peer) = port.next_connection()?;
         match handshake(stream, options, expected) {
             Ok((connection, handshake)) => {
                 let clone = connection.stream.try_clone().with_context(|| {
                     format!("socket env on port {number}: cloning the client's socket")
                 })?;
-                port.set(Slot::Attached(clone));
+                port.attach(clone);
                 log_line(&format!(
                     "socket env on port {number}: client {peer} connected ({}, {})",
                     handshake.describe(),
