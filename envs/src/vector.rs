@@ -41,12 +41,12 @@ pub struct EnvArgs {
     pub reconnect: bool,
     /// `--env socket`: seconds a connected client may take for any whole message (0: no limit); past it,
     /// training stops with an error naming the port.
-    #[arg(long, default_value_t = 60.0, value_parser = step_timeout_seconds)]
+    #[arg(long, default_value_t = 60.0, value_parser = step_timeout_seconds, allow_negative_numbers = true)]
     #[serde(default = "default_step_timeout")]
     pub step_timeout: f64,
     /// `--env socket`: the most values a client's handshake may declare for `actionCount` and for
     /// `observationCount` (networks and buffers are sized from them).
-    #[arg(long, default_value_t = crate::socket::DEFAULT_MAX_VALUES as u64, value_parser = clap::value_parser!(u64).range(1..=1 << 32))]
+    #[arg(long, default_value_t = crate::socket::DEFAULT_MAX_VALUES as u64, value_parser = clap::value_parser!(u64).range(1..=1 << 32), allow_negative_numbers = true)]
     #[serde(default = "default_socket_max_values")]
     pub socket_max_values: u64,
     /// `--env socket`: a shared secret every client must send as `"token"` in its handshake. Prefer the

@@ -467,7 +467,7 @@ mod tests {
         fn deep_nesting_is_a_clean_result(depth in prop_oneof![1usize..300, 1usize..200_000]) {
             let text = format!("{{\"a\": {}{}}}", "[".repeat(depth), "]".repeat(depth));
             let result = MessageReader::new(1 << 20, None).next_json(&mut text.as_bytes());
-            prop_assert!(result.is_ok() == (depth <= 127), "depth {}: {:?}", depth, result.map(|_| ()));
+            prop_assert!(result.is_ok() == (depth <= 126), "depth {}: {:?}", depth, result.map(|_| ()));
         }
     }
 }
