@@ -487,6 +487,9 @@ fn handshake(
     // A listener in non-blocking mode may hand out non-blocking sockets on some systems.
     stream.set_nonblocking(false).ok();
     stream.set_nodelay(true).ok();
+    // A client that stops reading would block the server's writes forever; past the timeout a write fails
+    // and counts as a disconnect.
+    stream.set_write_timeout(options.step_timeout).ok();
     // The handshake is JSON in both framings, and short.
     let mut connection = Connection {
         stream,
