@@ -204,4 +204,24 @@ mod tests {
             assert_eq!(batch.terminations[i], if r == 4.0 { 1.0 } else { 0.0 });
         }
     }
+
+    /// A vector step where copy 1's client disconnected: copies 0 and 2 are stored, copy 1 is not.
+    #[test]
+    fn an_interrupted_copy_stores_no_transition() {
+        let mut buffer = ReplayBuffer::new(10, 1, 1);
+        let step = VecStep {
+            observations: vec![10.0, 11.0, 12.0],
+            next_observations: vec![10.0, 1.0, 12.0],
+            rewards: vec![1.0, 0.0, 3.0],
+            terminated: vec![false; 3],
+            truncated: vec![false, true, false],
+            interrupted: vec![false, true, false],
+            ..VecStep::default()
+        };
+        buffer.push_vector_step(&[0.0, 1.0, 2.0], &[5.0, 6.0, 7.0], &step);
+        assert_eq!(buffer.len(), 2);
+        let arrays = buffer.to_arrays();
+        let rewards = arrays.iter().find(|a| a.name == "rewards").unwrap().values;
+        assert_eq!(rewards, [1.0, 3.0]);
+    }
 }

@@ -235,3 +235,60 @@ fn a_replay_buffer_too_big_for_the_machine_is_refused_at_once() {
         "{stderr}"
     );
 }
+
+#[test]
+fn an_evaluation_copy_that_serves_another_env_is_refused() {
+    use std::io::Write;
+    // Copy 0 trains on port P, the evaluation copy listens on P + 1; their clients name different extras.
+    let first = free_port();
+    let port = (first..first + 200)
+        .find(|&p| {
+            std::net::TcpListener::bind(("127.0.0.1", p)).is_ok()
+                && std::net::TcpListener::bind(("127.0.0.1", p + 1)).is_ok()
+        })
+        .expect("two free consecutive ports");
+    let sac = Command::new(binary("sac", "sac"))
+        .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
+        .args(["--evaluation-frequency", "1000", "--reconnect", "false"])
+        .args([
+            "--runs-dir",
+            std::env::temp_dir()
+                .join(format!("rlx-socket-eval-{}", std::process::id()))
+                .to_str()
+                .unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let connect = |port: u16, names: &str| {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        let mut stream = loop {
+            match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                Ok(stream) => break stream,
+                Err(_) if std::time::Instant::now() < deadline => {
+                    std::thread::sleep(std::time::Duration::from_millis(20))
+                }
+                Err(e) => panic!("connecting: {e}"),
+            }
+        };
+        let handshake =
+            format!(r#"{{"actionCount": 1, "observationCount": 3, "extraValueNames": [{names}]}}"#);
+        stream.write_all(handshake.as_bytes()).unwrap();
+        stream
+    };
+    let _training = connect(port, r#""speed""#);
+    let _evaluation = connect(port + 1, r#""height""#);
+    let output = sac.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("the evaluation copy serves another env")
+            && stderr.contains("height")
+            && stderr.contains("speed"),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(
+        std::env::temp_dir().join(format!("rlx-socket-eval-{}", std::process::id())),
+    );
+}
