@@ -23,9 +23,12 @@ pub struct EnvArgs {
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub nr_envs: u64,
     /// Worker threads that step the copies (1: on the calling thread). Handing work to threads costs ~10 µs
-    /// per vector step, so this pays off for MuJoCo or socket envs, not for classic control.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
-    pub env_threads: u64,
+    /// per vector step, so it pays off for MuJoCo, DeepMind Control, Atari and socket envs, not for classic
+    /// control. Unset: one per core (up to `--nr-envs`) for those, 1 for classic control. Results do not
+    /// depend on it.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    #[serde(default)]
+    pub env_threads: Option<u64>,
     /// `--env socket`: the address the env copies listen on for their clients.
     #[arg(long, default_value = "localhost")]
     #[serde(default = "default_ip")]
@@ -93,6 +96,40 @@ fn step_timeout_seconds(text: &str) -> Result<f64, String> {
 }
 
 impl EnvArgs {
+    /// Every flag at its default but `--env` and `--nr-envs`: for code that makes envs without a command
+    /// line (set the public fields after, e.g. `env_threads`).
+    pub fn new(env: &str, nr_envs: u64) -> EnvArgs {
+        use clap::{Args, FromArgMatches};
+        let nr_envs = nr_envs.to_string();
+        let matches = EnvArgs::augment_args(clap::Command::new("envs")).try_get_matches_from([
+            "envs",
+            "--env",
+            env,
+            "--nr-envs",
+            &nr_envs,
+        ]);
+        match matches.and_then(|m| EnvArgs::from_arg_matches(&m)) {
+            Ok(args) => args,
+            // Only `nr_envs == 0` can fail here: keep the copies at least one.
+            Err(_) => EnvArgs { nr_envs: 1, ..EnvArgs::new(env, 1) },
+        }
+    }
+
+    /// `--env-threads`, or where it is unset what is fast for this env: every core (at most one per copy)
+    /// where a step costs far more than the ~10 µs of handing it to a thread, the calling thread for classic
+    /// control (and for one copy).
+    pub fn env_threads(&self) -> usize {
+        if let Some(threads) = self.env_threads {
+            return threads as usize;
+        }
+        let cheap = registry::lookup(&self.env).is_ok_and(|r| r.family == "classic control");
+        if self.nr_envs <= 1 || cheap {
+            return 1;
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        cores.min(self.nr_envs as usize)
+    }
+
     /// Whether `--env` names the socket env (served by clients over TCP).
     pub fn is_socket(&self) -> bool {
         registry::normalized(&self.env) == SOCKET_ENV_ID
@@ -125,9 +162,9 @@ impl EnvArgs {
     pub fn make_vec(&self, seed: u64) -> Result<VecEnv> {
         if self.is_socket() {
             let envs = make_socket_envs(&self.socket_options()?, 0, self.nr_envs as usize)?;
-            return VecEnv::from_envs(envs, seed, self.env_threads as usize);
+            return VecEnv::from_envs(envs, seed, self.env_threads());
         }
-        VecEnv::new(&self.env, self.nr_envs as usize, seed, self.env_threads as usize)
+        VecEnv::new(&self.env, self.nr_envs as usize, seed, self.env_threads())
     }
 
     /// One more copy of `--env` (for evaluation or test mode); a socket copy listens on port + `index`.
@@ -380,5 +417,27 @@ impl VecEnv {
                 last.episodes.push(EpisodeEnd { env_index: i, episode_return, episode_length });
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn env_threads_default_to_every_core_where_a_step_is_expensive() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(
+            EnvArgs::new("cartpole", 16).env_threads(),
+            1,
+            "classic control steps in ~100 ns"
+        );
+        assert_eq!(EnvArgs::new("humanoid", 1).env_threads(), 1, "one copy needs no worker");
+        assert_eq!(EnvArgs::new("humanoid", 24).env_threads(), cores.min(24));
+        assert_eq!(EnvArgs::new("socket", 1000).env_threads(), cores.min(1000));
+        assert_eq!(EnvArgs::new("dmc/cartpole-swingup", 2).env_threads(), cores.min(2));
+        let given = EnvArgs { env_threads: Some(3), ..EnvArgs::new("cartpole", 16) };
+        assert_eq!(given.env_threads(), 3);
+        assert_eq!(EnvArgs::new("pendulum", 0).nr_envs, 1);
     }
 }

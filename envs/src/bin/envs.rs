@@ -45,8 +45,9 @@ enum Command {
         steps: u64,
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
         nr_envs: u64,
-        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
-        env_threads: u64,
+        /// Worker threads (unset: as the algorithms choose, one per core for all but classic control).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        env_threads: Option<u64>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// For `socket`: the address and first port the copies listen on for their clients.
@@ -103,15 +104,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { name, steps, nr_envs, env_threads, seed, ip, port } => {
             let args = envs::EnvArgs {
-                env: name,
-                nr_envs,
                 env_threads,
                 ip,
                 port,
                 reconnect: false,
-                step_timeout: 60.0,
-                socket_max_values: envs::socket::DEFAULT_MAX_VALUES as u64,
-                socket_token: None,
+                ..envs::EnvArgs::new(&name, nr_envs)
             };
             bench(&args, steps, seed)
         }
@@ -213,7 +210,7 @@ fn trace(
 
 /// Steps/s of `args.nr_envs` copies (a socket env too: then clients must connect) with random actions.
 fn bench(args: &envs::EnvArgs, steps: u64, seed: u64) -> Result<()> {
-    let (nr_envs, env_threads) = (args.nr_envs as usize, args.env_threads as usize);
+    let (nr_envs, env_threads) = (args.nr_envs as usize, args.env_threads());
     let mut vec_env = args.make_vec(seed)?;
     let space: Space = vec_env.spec().action_space.clone();
     // Actions are drawn before timing, so the figure is the env's cost alone.
