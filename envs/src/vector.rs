@@ -111,7 +111,7 @@ impl EnvArgs {
         match matches.and_then(|m| EnvArgs::from_arg_matches(&m)) {
             Ok(args) => args,
             // Only `nr_envs == 0` can fail here: keep the copies at least one.
-            Err(_) => EnvArgs { nr_envs: 1, ..EnvArgs::new(env, 1) },
+            Err(_) => EnvArgs::new(env, 1),
         }
     }
 

@@ -64,21 +64,26 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     std::fs::remove_dir_all(&runs).unwrap();
 }
 
+/// A connection to `port`, retrying for up to a minute while the trainer starts and binds it.
+fn connect_when_listening(port: u16) -> std::net::TcpStream {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(stream) => return stream,
+            Err(_) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            Err(e) => panic!("connecting to port {port}: {e}"),
+        }
+    }
+}
+
 /// A client that serves `good_steps` valid steps (3 observations, 1 action, episodes of 200 steps) and then
 /// a malformed reply.
 fn faulty_client(port: u16, good_steps: usize) -> std::thread::JoinHandle<()> {
     use std::io::{BufRead, BufReader, Write};
     std::thread::spawn(move || {
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-        let mut stream = loop {
-            match std::net::TcpStream::connect(("127.0.0.1", port)) {
-                Ok(stream) => break stream,
-                Err(_) if std::time::Instant::now() < deadline => {
-                    std::thread::sleep(std::time::Duration::from_millis(50))
-                }
-                Err(e) => panic!("connecting: {e}"),
-            }
-        };
+        let mut stream = connect_when_listening(port);
         let mut reader = BufReader::new(stream.try_clone().unwrap());
         stream
             .write_all(br#"{"actionCount": 1, "observationCount": 3}{"observation": [1, 0, 0]}"#)
@@ -154,16 +159,7 @@ fn peak_rss(pid: u32) -> u64 {
 /// answered before it closed the connection.
 fn answer_to(port: u16, handshake: &[u8]) -> String {
     use std::io::{Read, Write};
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    let mut stream = loop {
-        match std::net::TcpStream::connect(("127.0.0.1", port)) {
-            Ok(stream) => break stream,
-            Err(_) if std::time::Instant::now() < deadline => {
-                std::thread::sleep(std::time::Duration::from_millis(20))
-            }
-            Err(e) => panic!("connecting: {e}"),
-        }
-    };
+    let mut stream = connect_when_listening(port);
     stream.write_all(handshake).unwrap();
     let mut answer = String::new();
     let _ = stream.read_to_string(&mut answer);
@@ -220,8 +216,10 @@ fn an_oversized_handshake_is_refused_within_a_second_and_memory_stays_small() {
 
 #[test]
 fn a_replay_buffer_too_big_for_the_machine_is_refused_at_once() {
+    // The binary first (`binary` may build it), then the clock.
+    let sac = binary("sac", "sac");
     let started = std::time::Instant::now();
-    let output = Command::new(binary("sac", "sac"))
+    let output = Command::new(sac)
         .args(["--env", "pendulum", "--buffer-size", "100000000000"])
         .args(["--runs-dir", "/nonexistent-never-written"])
         .output()
@@ -262,16 +260,7 @@ fn an_evaluation_copy_that_serves_another_env_is_refused() {
         .spawn()
         .unwrap();
     let connect = |port: u16, names: &str| {
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-        let mut stream = loop {
-            match std::net::TcpStream::connect(("127.0.0.1", port)) {
-                Ok(stream) => break stream,
-                Err(_) if std::time::Instant::now() < deadline => {
-                    std::thread::sleep(std::time::Duration::from_millis(20))
-                }
-                Err(e) => panic!("connecting: {e}"),
-            }
-        };
+        let mut stream = connect_when_listening(port);
         let handshake =
             format!(r#"{{"actionCount": 1, "observationCount": 3, "extraValueNames": [{names}]}}"#);
         stream.write_all(handshake.as_bytes()).unwrap();
