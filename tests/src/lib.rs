@@ -1,8 +1,9 @@
 //! Helpers for the workspace's end-to-end tests (in `tests/tests/`), which run the binaries as a user would.
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output};
 use std::sync::Once;
+use std::time::{Duration, Instant};
 
 static BUILD: Once = Once::new();
 
@@ -39,6 +40,48 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
     let path = profile_dir.join(bin);
     assert!(path.exists(), "{} was not built by package {package}", path.display());
     path
+}
+
+/// Waits for `child` (spawned with piped stdout and stderr) for at most `limit`, reading both pipes as it
+/// runs so a chatty child cannot block on a full pipe. A child still running at the deadline is killed and
+/// the test fails with what it printed: a trainer that waits for a client that never comes (the client
+/// failed first) fails the test instead of hanging the suite.
+pub fn wait_or_kill(mut child: Child, limit: Duration) -> Output {
+    use std::io::Read;
+    fn drain(pipe: Option<impl Read + Send + 'static>) -> std::thread::JoinHandle<Vec<u8>> {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            if let Some(mut pipe) = pipe {
+                let _ = pipe.read_to_end(&mut bytes);
+            }
+            bytes
+        })
+    }
+    let (stdout, stderr) = (drain(child.stdout.take()), drain(child.stderr.take()));
+    let deadline = Instant::now() + limit;
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("polling the child") {
+            break Some(status);
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let output = Output {
+        status: status.unwrap_or_else(|| child.wait().expect("reaping the killed child")),
+        stdout: stdout.join().unwrap(),
+        stderr: stderr.join().unwrap(),
+    };
+    assert!(
+        status.is_some(),
+        "still running after {limit:?}, killed\nstdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
 }
 
 /// Runs `envs` with `args` and returns its output.

@@ -1,8 +1,9 @@
 //! `sac --env socket` trained end to end on Pendulum-v1 served by the Python Gymnasium client
 //! (`clients/python`, run from the test venv), reaching the threshold of the native Pendulum test.
 
-use rlx_tests::{binary, last_10_pendulum_episodes, workspace_root};
+use rlx_tests::{binary, last_10_pendulum_episodes, wait_or_kill, workspace_root};
 use std::process::{Command, Stdio};
+use std::time::Duration;
 
 /// A port nobody listens on right now.
 fn free_port() -> u16 {
@@ -17,6 +18,8 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     let root = workspace_root();
     let python = root.join(".venv/bin/python");
     assert!(python.exists(), "run scripts/setup first (it makes .venv)");
+    // The binary before the clients: they give up connecting after a minute, and a build can take longer.
+    let sac = binary("sac", "sac");
     // The server needs a token (from the environment, as PROTOCOL.md advises); the client has it, and an
     // intruder with a wrong one is refused without disturbing training.
     let client_with = |token: &str| {
@@ -32,14 +35,17 @@ fn sac_learns_pendulum_served_by_the_python_gymnasium_client() {
     let intruder = client_with("guessed");
     let mut client = client_with("s3cret-for-this-test");
     // The native test's settings (tests/tests/sac.rs): 15k steps, 64 units, a log row every 1000 steps.
-    let output = Command::new(binary("sac", "sac"))
+    let trainer = Command::new(sac)
         .env("RLX_SOCKET_TOKEN", "s3cret-for-this-test")
         .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port])
         .args(["--total-timesteps", "15000", "--nr-hidden-units", "64"])
         .args(["--logging-frequency", "1000", "--seed", "1"])
         .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap();
+    let output = wait_or_kill(trainer, Duration::from_secs(600));
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     assert!(stdout.contains(&format!("waiting for client on port {port}")), "{stdout}");
@@ -69,6 +75,13 @@ fn connect_when_listening(port: u16) -> std::net::TcpStream {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
     loop {
         match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            // Retrying a free ephemeral port can connect the socket to itself (TCP simultaneous open):
+            // the client would then serve itself and hold the port until the trainer binds it and
+            // waits forever. Such a connection is dropped and retried.
+            Ok(stream) if stream.local_addr().ok() == stream.peer_addr().ok() => {
+                drop(stream);
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
             Ok(stream) => return stream,
             Err(_) if std::time::Instant::now() < deadline => {
                 std::thread::sleep(std::time::Duration::from_millis(20))
@@ -116,15 +129,18 @@ fn a_malformed_reply_stops_training_with_the_port_named_and_the_model_saved() {
     let runs = std::env::temp_dir().join(format!("rlx-socket-fault-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&runs);
     let port = free_port();
-    let client = faulty_client(port, 1500);
-    let output = Command::new(binary("sac", "sac"))
+    let trainer = Command::new(binary("sac", "sac"))
         .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
         .args(["--total-timesteps", "5000", "--learning-starts", "1000"])
         .args(["--nr-hidden-units", "16", "--save-model"])
         .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap();
-    client.join().unwrap();
+    let client = faulty_client(port, 1500);
+    let output = wait_or_kill(trainer, Duration::from_secs(180));
+    client.join().expect("the faulty client ran to its end");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
     assert!(
@@ -181,7 +197,7 @@ fn an_oversized_handshake_is_refused_within_a_second_and_memory_stays_small() {
         .unwrap();
     let answer = answer_to(port, HUGE_HANDSHAKE);
     let sent = std::time::Instant::now();
-    let output = sac.wait_with_output().unwrap();
+    let output = wait_or_kill(sac, Duration::from_secs(60));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(sent.elapsed() < std::time::Duration::from_secs(1), "{:?}", sent.elapsed());
     assert!(answer.contains("over the limit of 1000000 values"), "{answer}");
@@ -268,7 +284,7 @@ fn an_evaluation_copy_that_serves_another_env_is_refused() {
     };
     let _training = connect(port, r#""speed""#);
     let _evaluation = connect(port + 1, r#""height""#);
-    let output = sac.wait_with_output().unwrap();
+    let output = wait_or_kill(sac, Duration::from_secs(60));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!output.status.success() && !stderr.contains("panicked"), "{stderr}");
     assert!(

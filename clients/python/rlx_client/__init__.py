@@ -47,6 +47,11 @@ class RlxClient:
         while True:
             try:
                 self.sock = socket.create_connection((host, port), timeout=connect_timeout)
+                # Retrying a port in the ephemeral range that nobody listens on yet can connect the socket
+                # to itself (TCP simultaneous open); that is no server, and it would hold the port.
+                if self.sock.getsockname() == self.sock.getpeername():
+                    self.sock.close()
+                    raise ConnectionRefusedError("connected to itself")
                 break
             except (ConnectionRefusedError, OSError):
                 if time.monotonic() > deadline:
