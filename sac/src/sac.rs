@@ -7,7 +7,9 @@ use anyhow::Result;
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, sac_metrics, Adam, Temperature, PARALLEL_MIN_UNITS};
+use envs::nn::{
+    batch, on_two_threads, polyak_update, sac_metrics, Adam, Temperature, PARALLEL_MIN_UNITS,
+};
 use envs::replay_buffer::Batch;
 use rand_chacha::ChaCha8Rng;
 
@@ -155,10 +157,7 @@ impl Agent {
             Ok((q, loss, grads))
         };
         let (first, second) = match self.hidden_units >= PARALLEL_MIN_UNITS {
-            true => std::thread::scope(|scope| {
-                let second = scope.spawn(|| half(&self.critics[1]));
-                (half(&self.critics[0]), second.join().expect("critic thread panicked"))
-            }),
+            true => on_two_threads(|| half(&self.critics[0]), || half(&self.critics[1])),
             false => (half(&self.critics[0]), half(&self.critics[1])),
         };
         let ((q1, loss1, grads1), (_, loss2, grads2)) = (first?, second?);

@@ -94,12 +94,12 @@ fn split_members<R: Send>(
     if half == members {
         return vec![work(0..members, first)];
     }
-    std::thread::scope(|scope| {
-        let work = &work;
-        let other = scope.spawn(move || work(half..members, second));
-        let mine = work(0..half, first);
-        vec![mine, other.join().expect("ensemble thread panicked")]
-    })
+    let work = &work;
+    let (mine, other) = crate::nn::on_two_threads(
+        move || work(0..half, first),
+        move || work(half..members, second),
+    );
+    vec![mine, other]
 }
 
 impl CustomOp2 for EnsembleMlp {

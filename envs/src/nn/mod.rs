@@ -40,6 +40,9 @@ use gemm::Parallelism;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::OnceLock;
 
 /// log(2 pi) / 2, the constant of every Gaussian log-density.
 pub const HALF_LOG_TWO_PI: f64 = 0.918_938_533_204_672_7;
@@ -47,6 +50,59 @@ pub const HALF_LOG_TWO_PI: f64 = 0.918_938_533_204_672_7;
 /// Layers at least this wide split their work over two threads (critic ensembles, SAC's two critics).
 /// Measured: below it, handing work to a thread costs more than it saves (BENCHMARKS.md).
 pub const PARALLEL_MIN_UNITS: usize = 128;
+
+/// Matmuls of at least this many multiply-adds split over the matmul threads (see [`set_matmul_threads`]):
+/// a layer of 256 units on a batch of 256 (16.8M) does, one of 64 (1M) does not.
+pub const SPLIT_MIN_MACS: usize = 1 << 23;
+
+/// The threads that wide matmuls split over; 1 keeps every matmul on its caller's thread.
+static MATMUL_THREADS: AtomicUsize = AtomicUsize::new(1);
+/// Their pool, made on the first split matmul (rayon's global pool is sized for candle's own ops).
+static MATMUL_POOL: OnceLock<Option<rayon::ThreadPool>> = OnceLock::new();
+
+thread_local! {
+    /// Set on both threads of a two-way split of an update's own (critic halves, ensemble members): they
+    /// already keep two cores busy, so their matmuls stay on the thread that calls them.
+    static IN_TWO_WAY_SPLIT: Cell<bool> = const { Cell::new(false) };
+}
+
+/// How many threads the wide matmuls of an update split over (the algorithms' `--threads`). Call it before
+/// the first update: the pool keeps the size it was made with.
+pub fn set_matmul_threads(threads: usize) {
+    MATMUL_THREADS.store(threads.max(1), Ordering::Relaxed);
+}
+
+/// Runs `here` on this thread and `there` on a second one and returns both results. Matmuls inside either
+/// are not split further (the two threads already use two cores).
+pub fn on_two_threads<A: Send, B: Send>(
+    here: impl FnOnce() -> A + Send,
+    there: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    std::thread::scope(|scope| {
+        let there = scope.spawn(|| in_two_way_split(there));
+        let mine = in_two_way_split(here);
+        (mine, there.join().expect("the second thread of a two-way split panicked"))
+    })
+}
+
+/// Runs `f` with this thread marked as one of a two-way split.
+fn in_two_way_split<R>(f: impl FnOnce() -> R) -> R {
+    let before = IN_TWO_WAY_SPLIT.with(|flag| flag.replace(true));
+    let result = f();
+    IN_TWO_WAY_SPLIT.with(|flag| flag.set(before));
+    result
+}
+
+/// The pool a matmul of `macs` multiply-adds on this thread splits over, if it does.
+fn matmul_pool(macs: usize) -> Option<&'static rayon::ThreadPool> {
+    let threads = MATMUL_THREADS.load(Ordering::Relaxed);
+    if threads < 2 || macs < SPLIT_MIN_MACS || IN_TWO_WAY_SPLIT.with(Cell::get) {
+        return None;
+    }
+    MATMUL_POOL
+        .get_or_init(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().ok())
+        .as_ref()
+}
 
 /// An (rows, cols) f32 tensor of a flat row-major slice (one row per observation, action, ...).
 pub fn batch(values: &[f32], cols: usize) -> candle_core::Result<Tensor> {
@@ -122,29 +178,37 @@ pub(crate) fn matmul(
         assert!(lhs.len() as isize > (m as isize - 1) * lhs_rs + (k as isize - 1) * lhs_cs);
         assert!(rhs.len() as isize > (k as isize - 1) * rhs_rs + (n as isize - 1) * rhs_cs);
     }
-    // SAFETY: the asserts above keep every index the strides describe inside the slices.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs,
-            lhs_rs,
-            rhs.as_ptr(),
-            rhs_cs,
-            rhs_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            Parallelism::None,
-        );
+    let mut run = |parallelism| {
+        // SAFETY: the asserts above keep every index the strides describe inside the slices.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                accumulate,
+                lhs.as_ptr(),
+                lhs_cs,
+                lhs_rs,
+                rhs.as_ptr(),
+                rhs_cs,
+                rhs_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            );
+        }
+    };
+    // gemm splits the output into blocks, each summed over k as on one thread: the values do not depend
+    // on the split.
+    match matmul_pool(m * n * k) {
+        Some(pool) => pool.install(|| run(Parallelism::Rayon(pool.current_num_threads()))),
+        None => run(Parallelism::None),
     }
 }
 

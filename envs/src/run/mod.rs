@@ -66,11 +66,13 @@ pub struct RunnerArgs {
     /// Deterministic episodes that `--mode test` runs.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub nr_test_episodes: u64,
-    /// Compute threads of candle's ops (1 is fastest at these network sizes on 2 cores). Not a limit on the
-    /// process: critics of 128 units or more compute their halves on a second thread, `--env-threads`
-    /// steps the env copies on more, and MuJoCo's and the logger's own work comes on top.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
-    pub threads: u64,
+    /// Compute threads of an update [default: one per core]: matmuls of 8M multiply-adds or more (a layer of
+    /// 256 units on a batch of 256) split over them, and critics of 128 units or more compute their halves
+    /// on two. candle's elementwise ops stay on one thread (faster at these sizes). 1 keeps the update on
+    /// one core. Not a limit on the process: `--env-threads` steps the env copies, and MuJoCo's and the
+    /// logger's own work comes on top.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: Option<u64>,
 }
 
 /// Runs `main`'s body and turns an error into `error: <chain>` on stderr and exit status 1.
@@ -81,11 +83,16 @@ pub fn exit_on_error(result: Result<()>) {
     }
 }
 
-/// Sets candle's and rayon's thread count. Called before the first tensor op: unset, candle re-reads
-/// /proc/cpuinfo on every matmul (ten times slower at these sizes).
-pub fn set_threads(threads: u64) {
-    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-    std::env::set_var("CANDLE_NUM_THREADS", threads.to_string());
+/// Sets the threads of an update (`None`: one per core): wide matmuls split over them
+/// ([`crate::nn::set_matmul_threads`]); candle's own ops and rayon's global pool get one. Called before the
+/// first tensor op: unset, candle re-reads /proc/cpuinfo on every matmul (ten times slower at these sizes).
+pub fn set_threads(threads: Option<u64>) {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    std::env::set_var("CANDLE_NUM_THREADS", "1");
+    crate::nn::set_matmul_threads(match threads {
+        Some(threads) => threads as usize,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    });
 }
 
 /// The configuration of this run: the command line, then RL-X's rules.
@@ -138,7 +145,7 @@ where
     if let Some(run_dir) = value["resume"].as_str().map(PathBuf::from) {
         value = resumed_config::<C>(&run_dir, &value, &hyperparameters, &matches)?;
     }
-    set_threads(value["threads"].as_u64().unwrap_or(1));
+    set_threads(value["threads"].as_u64());
     if value["mode"] == "test" {
         if value["load_model"].is_null() {
             bail!("--mode test needs --load-model PATH (a models/best or models/latest folder of a run)");

@@ -32,17 +32,19 @@ fn for_each_member(
     }
     let half = members / 2;
     let (first, second) = out.split_at_mut(half * chunk_len);
-    std::thread::scope(|scope| {
-        let work = &work;
-        scope.spawn(move || {
+    let work = &work;
+    crate::nn::on_two_threads(
+        move || {
+            for (e, chunk) in first.chunks_exact_mut(chunk_len).enumerate() {
+                work(e, chunk);
+            }
+        },
+        move || {
             for (i, chunk) in second.chunks_exact_mut(chunk_len).enumerate() {
                 work(half + i, chunk);
             }
-        });
-        for (e, chunk) in first.chunks_exact_mut(chunk_len).enumerate() {
-            work(e, chunk);
-        }
-    });
+        },
+    );
 }
 
 /// (members, batch, inputs, outputs, whether x is shared), checked against each other.
