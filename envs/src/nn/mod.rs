@@ -159,16 +159,29 @@ pub(crate) fn with_f32<R>(
 }
 
 /// `dst (m x n) = [dst +] lhs (m x k) * rhs (k x n)`, each operand given by its row and column strides, so
-/// a transpose is a swap of strides rather than a copy.
+/// a transpose is a swap of strides rather than a copy. Wide ones split over the matmul threads.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul(
-    (m, n, k): (usize, usize, usize),
+    shape: (usize, usize, usize),
     dst: &mut [f32],
     accumulate: bool,
     lhs: &[f32],
-    (lhs_rs, lhs_cs): (isize, isize),
+    lhs_strides: (isize, isize),
     rhs: &[f32],
-    (rhs_rs, rhs_cs): (isize, isize),
+    rhs_strides: (isize, isize),
+) {
+    let pool = matmul_pool(shape.0 * shape.1 * shape.2);
+    matmul_on(pool, shape, dst, accumulate, (lhs, lhs_strides), (rhs, rhs_strides))
+}
+
+/// [`matmul`] on `pool`'s threads, or on the caller's with `None`.
+fn matmul_on(
+    pool: Option<&rayon::ThreadPool>,
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    accumulate: bool,
+    (lhs, (lhs_rs, lhs_cs)): (&[f32], (isize, isize)),
+    (rhs, (rhs_rs, rhs_cs)): (&[f32], (isize, isize)),
 ) {
     if m == 0 || n == 0 {
         return;
@@ -206,9 +219,41 @@ pub(crate) fn matmul(
     };
     // gemm splits the output into blocks, each summed over k as on one thread: the values do not depend
     // on the split.
-    match matmul_pool(m * n * k) {
+    match pool {
         Some(pool) => pool.install(|| run(Parallelism::Rayon(pool.current_num_threads()))),
         None => run(Parallelism::None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A matmul split over two threads gives the same bits as on one, for SAC's and PPO's wide shapes and
+    /// a transposed operand (the backward pass's x^T dy): `--threads` never changes a run's values.
+    #[test]
+    fn a_split_matmul_gives_the_same_bits() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for (m, n, k) in [(256, 256, 393), (393, 256, 256), (1536, 64, 376)] {
+            let lhs = testing::values(m * k, 0.013);
+            let rhs: Vec<f32> = testing::values(k * n, 0.007).iter().map(|v| v.sin()).collect();
+            let (mut one, mut two) = (vec![0.5f32; m * n], vec![0.5f32; m * n]);
+            // lhs read as its transpose (k x m stored), rhs row-major; accumulating into dst.
+            let operands = |dst: &mut [f32], pool| {
+                matmul_on(
+                    pool,
+                    (m, n, k),
+                    dst,
+                    true,
+                    (&lhs, (1, m as isize)),
+                    (&rhs, (n as isize, 1)),
+                )
+            };
+            operands(&mut one, None);
+            operands(&mut two, Some(&pool));
+            assert!(one.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits()), "{m}x{n}x{k}");
+            assert!(one.iter().any(|v| (v - 0.5).abs() > 1e-3), "the product is not trivial");
+        }
     }
 }
 
