@@ -267,6 +267,10 @@ pub struct TrainingState<X = NoExtras> {
     /// Where the replay buffer writes next, when it was saved.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_buffer_next: Option<usize>,
+    /// The returns of the last 100 training episodes (oldest first), so a resumed run compares its next
+    /// episodes against `best_recent_return` over the same window (absent in older checkpoints: empty).
+    #[serde(default)]
+    pub recent_returns: Vec<f64>,
     /// The algorithm's own counters and statistics.
     #[serde(flatten)]
     pub extras: X,
@@ -311,6 +315,8 @@ pub struct Latest<'a, I, X> {
     pub optimizers: &'a [(&'a str, &'a Adam)],
     pub info: &'a I,
     pub counters: Counters,
+    /// The returns of the last 100 training episodes, oldest first.
+    pub recent_returns: &'a [f64],
     pub rng: &'a ChaCha8Rng,
     /// The replay buffer, with `--save-replay-buffer`.
     pub replay_buffer: Option<&'a ReplayBuffer>,
@@ -331,6 +337,7 @@ pub fn save_latest<I: Serialize, X: Serialize>(dir: &Path, latest: &Latest<I, X>
         rng_word_pos: latest.rng.get_word_pos().to_string(),
         optimizer_steps: latest.optimizers.iter().map(|(_, o)| o.steps).collect(),
         replay_buffer_next: latest.replay_buffer.map(ReplayBuffer::write_position),
+        recent_returns: latest.recent_returns.to_vec(),
         extras: &latest.extras,
     };
     commit_folder(dir, latest.counters.global_step, |fresh| {
@@ -436,7 +443,9 @@ pub fn load_latest<X: DeserializeOwned>(
 /// `--resume RUN_DIR`: restores `RUN_DIR/models/latest` into the agent's `vars` and `optimizers` (and the
 /// replay `buffer`, if the checkpoint holds one) and the random generator `rng`, and reseeds the env copies
 /// past their original seeds (their episodes cannot be restored: they start afresh). `None` without
-/// `--resume`.
+/// `--resume`, and for a run stopped before its first checkpoint: it starts again from step 0 (with the
+/// run's saved configuration, which `parse_config` read), so "always pass `--resume`" is a correct
+/// requeue script.
 pub fn resume<X: DeserializeOwned>(
     run_dir: Option<&Path>,
     agent: &mut impl Checkpointed,
@@ -449,6 +458,13 @@ pub fn resume<X: DeserializeOwned>(
     let vars = agent.variables();
     let (vars, optimizers) = (&vars[..], &mut agent.optimizers()[..]);
     let latest = run_dir.join("models/latest");
+    if !resolve(&latest)?.join(STATE).is_file() {
+        crate::logging::log_line(&format!(
+            "{} has no checkpoint yet: starting the run from step 0 with its saved configuration",
+            run_dir.display()
+        ));
+        return Ok(None);
+    }
     let has_buffer = buffer.is_some();
     let mut restored_rows = 0;
     let restored = match buffer {
@@ -641,6 +657,7 @@ mod tests {
             optimizers: &[("policy_optimizer", &adam)],
             info: &info,
             counters,
+            recent_returns: &[-3.5, 12.25],
             rng: &rng,
             replay_buffer: Some(&buffer),
             replay_columns: vec![("discounts", &discounts, 1)],
@@ -680,6 +697,7 @@ mod tests {
         assert_eq!(fresh_adam.steps, 1);
         assert_eq!(restored.state.counters(), Counters { global_step: 700, ..counters });
         assert_eq!(restored.state.extras, Extras { nr_iterations: 7 });
+        assert_eq!(restored.state.recent_returns, [-3.5, 12.25]);
         let mut restored_rng = restored.state.rng().unwrap();
         assert_eq!(restored_rng.random::<u64>(), rng.clone().random::<u64>());
         assert_eq!(fresh_buffer.to_arrays().len(), buffer.to_arrays().len());

@@ -1,7 +1,7 @@
 //! The run folder a training run leaves behind: config.json, progress.csv and a TensorBoard file that
 //! TensorBoard itself reads back.
 
-use envs::logging::{Logger, RunArgs};
+use envs::logging::{Logger, ResumeAt, RunArgs};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -128,14 +128,78 @@ fn a_resumed_run_keeps_rows_up_to_its_checkpoint_and_appends() {
     assert!(again.contains("already holds a run"), "{again}");
 
     // A checkpoint at step 2000: the row of step 3000 is logged again by the resumed process.
-    let mut resumed = Logger::resume(&args, 4000, 2000, 1).unwrap();
+    let at = ResumeAt { global_step: 2000, nr_episodes: 1, recent_returns: vec![-150.5] };
+    let mut resumed = Logger::resume(&args, 4000, at).unwrap();
     assert_eq!(resumed.nr_episodes(), 1);
+    // The window of the last 100 episodes continues from the checkpoint's, not empty.
+    assert_eq!(resumed.recent_return(), Some(-150.5));
+    resumed.add_episodes(&[envs::EpisodeEnd {
+        env_index: 0,
+        episode_return: -50.5,
+        episode_length: 200,
+    }]);
+    assert_eq!(resumed.recent_return(), Some(-100.5));
     resumed.add("loss/q_loss", 0.125);
     resumed.write(3000).unwrap();
     let csv = std::fs::read_to_string(runs.join("proj/exp/run1/progress.csv")).unwrap();
     let steps: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(steps, ["1000", "2000", "3000"], "{csv}");
     assert!(csv.lines().last().unwrap().contains("0.125"), "{csv}");
+    std::fs::remove_dir_all(&runs).unwrap();
+}
+
+/// Every (tag, step) of a run folder's event files as TensorBoard's own reader sees them, with how often
+/// each appears.
+fn tensorboard_scalars(run_dir: &Path) -> BTreeMap<(String, i64), Vec<f64>> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv/bin/python");
+    assert!(python.exists(), "{} is missing: run scripts/setup", python.display());
+    let output = Command::new(&python)
+        .arg(root.join("scripts/read_tensorboard.py"))
+        .arg(run_dir)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let mut scalars: BTreeMap<(String, i64), Vec<f64>> = BTreeMap::new();
+    for line in String::from_utf8(output.stdout).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let key = (v["tag"].as_str().unwrap().to_string(), v["step"].as_i64().unwrap());
+        scalars.entry(key).or_default().push(v["value"].as_f64().unwrap());
+    }
+    scalars
+}
+
+#[test]
+fn a_resumed_run_shows_each_step_once_in_tensorboard() {
+    let runs = temp_runs_dir("tb-resume");
+    let args = run_args(&runs, true);
+    let mut logger = Logger::create(&args, &serde_json::json!({}), 3000).unwrap();
+    log_three_steps(&mut logger);
+    drop(logger);
+    // Resumed (in the same second: a second event file) from a checkpoint at 2000: 3000 is logged again.
+    let at = ResumeAt { global_step: 2000, nr_episodes: 1, recent_returns: vec![-150.5] };
+    let mut resumed = Logger::resume(&args, 4000, at).unwrap();
+    resumed.add("loss/q_loss", 0.125);
+    resumed.write(3000).unwrap();
+    resumed.add("loss/q_loss", 0.0625);
+    resumed.write(4000).unwrap();
+    drop(resumed);
+    let files = std::fs::read_dir(runs.join("proj/exp/run1"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().contains("tfevents"))
+        .count();
+    assert_eq!(files, 2);
+    let scalars = tensorboard_scalars(&runs.join("proj/exp/run1"));
+    let q = |step: i64| scalars.get(&("loss/q_loss".to_string(), step)).cloned();
+    assert_eq!(q(1000), Some(vec![1.5]));
+    assert_eq!(q(2000), Some(vec![0.5]), "the checkpoint's own step is kept, as in progress.csv");
+    assert_eq!(q(3000), Some(vec![0.125]), "the step logged before the kill is dropped");
+    assert_eq!(q(4000), Some(vec![0.0625]));
+    // A tag the resumed run did not log again is dropped past the checkpoint too.
+    assert_eq!(scalars.get(&("rollout/episode_return".to_string(), 1000)), Some(&vec![-150.5]));
+    assert!(scalars.keys().all(|(_, step)| *step <= 4000));
+    assert!(scalars.values().all(|values| values.len() == 1), "{scalars:?}");
     std::fs::remove_dir_all(&runs).unwrap();
 }
 

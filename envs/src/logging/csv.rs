@@ -4,10 +4,12 @@
 //!
 //! Metrics can first appear late (evaluation returns, the first finished episode). When one does, the file
 //! is rewritten with the wider header; otherwise rows are appended, so a crash loses nothing already logged.
+//! A rewrite (a new column, a resume) goes to a temporary file that is synced and then renamed over
+//! `progress.csv`: a kill at any moment leaves the old file or the new one, never a truncated one.
 
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
-use std::fs::{File, OpenOptions};
+use std::fs::OpenOptions;
 use std::path::{Path, PathBuf};
 
 pub struct CsvLog {
@@ -18,8 +20,14 @@ pub struct CsvLog {
 }
 
 impl CsvLog {
+    /// A new, empty `progress.csv`; an error (of kind `AlreadyExists`) if the file exists: the run folder
+    /// belongs to another run.
     pub fn create(path: &Path) -> Result<CsvLog> {
-        File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .with_context(|| format!("creating {}", path.display()))?;
         Ok(CsvLog {
             path: path.to_path_buf(),
             columns: vec!["global_step".into()],
@@ -28,8 +36,13 @@ impl CsvLog {
     }
 
     /// Continues an existing `progress.csv`, dropping rows after `global_step` (a resumed run logs them
-    /// again from its checkpoint) and rewriting the file so it holds exactly what is kept.
+    /// again from its checkpoint) and rewriting the file so it holds exactly what is kept. A missing file
+    /// (a run folder that holds only its config.json so far) starts empty.
     pub fn resume(path: &Path, global_step: u64) -> Result<CsvLog> {
+        if !path.exists() {
+            let log = CsvLog::create(path)?;
+            return Ok(log);
+        }
         let context = || format!("reading {}", path.display());
         let mut reader = csv::ReaderBuilder::new()
             .has_headers(false)
@@ -55,10 +68,12 @@ impl CsvLog {
         Ok(log)
     }
 
+    /// Writes the whole file anew: into `progress.csv.tmp`, synced, then renamed over `progress.csv`.
     fn rewrite(&self) -> Result<()> {
-        let context = || format!("writing {}", self.path.display());
+        let temporary = self.path.with_extension("csv.tmp");
+        let context = || format!("writing {}", temporary.display());
         let mut writer =
-            csv::WriterBuilder::new().flexible(true).from_path(&self.path).with_context(context)?;
+            csv::WriterBuilder::new().flexible(true).from_path(&temporary).with_context(context)?;
         writer.write_record(&self.columns).with_context(context)?;
         for row in &self.rows {
             // Rows from before a column existed are shorter: pad them.
@@ -66,7 +81,10 @@ impl CsvLog {
                 (0..self.columns.len()).map(|i| row.get(i).map(String::as_str).unwrap_or(""));
             writer.write_record(padded).with_context(context)?;
         }
-        writer.flush().with_context(context)
+        let file = writer.into_inner().map_err(|e| e.into_error()).with_context(context)?;
+        file.sync_all().with_context(context)?;
+        std::fs::rename(&temporary, &self.path)
+            .with_context(|| format!("renaming {} to {}", temporary.display(), self.path.display()))
     }
 
     pub fn write_row(&mut self, step: u64, metrics: &BTreeMap<String, f64>) -> Result<()> {

@@ -31,8 +31,20 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 /// How many finished episodes the "recent return" of the progress line averages, as SB3 and RL-X do.
 const RECENT_EPISODES: usize = 100;
 
+/// `<unix seconds>-<6 random hex digits>`: runs started in the same second (seeds of a sweep, tasks of a
+/// job array on several nodes) get folders of their own.
 fn default_run_name() -> String {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0).to_string()
+    let seconds = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    format!("{seconds}-{:06x}", rand::random::<u32>() & 0xff_ffff)
+}
+
+/// Where a resumed run continues: its checkpoint's step, episode count and last 100 episode returns
+/// (all zero and empty for a run resumed before its first checkpoint, which starts again).
+#[derive(Clone, Debug, Default)]
+pub struct ResumeAt {
+    pub global_step: u64,
+    pub nr_episodes: u64,
+    pub recent_returns: Vec<f64>,
 }
 
 /// Where a run is logged and what it tracks (`#[command(flatten)]` it into an algorithm's config).
@@ -44,7 +56,7 @@ pub struct RunArgs {
     /// Experiment folder under the project.
     #[arg(long, default_value = "placeholder")]
     pub exp_name: String,
-    /// Run folder under the experiment (default: the start time in Unix seconds).
+    /// Run folder under the experiment (default: the start time in Unix seconds and a random suffix).
     #[arg(long, default_value_t = default_run_name(), hide_default_value = true)]
     pub run_name: String,
     /// Print RL-X's table of all metrics at each log step (otherwise one progress line).
@@ -93,6 +105,8 @@ pub struct Logger {
     total_timesteps: u64,
     started: Instant,
     last_write: (Instant, u64),
+    /// The step of the last row written by this process.
+    last_row: Option<u64>,
 }
 
 impl Logger {
@@ -100,15 +114,19 @@ impl Logger {
     /// `models/` and, with `--track-tb`, the event file.
     pub fn create(run: &RunArgs, config: &impl Serialize, total_timesteps: u64) -> Result<Logger> {
         let run_dir = run.run_dir();
-        if run_dir.join("progress.csv").exists() {
-            anyhow::bail!(
-                "{} already holds a run; choose another --run-name (or resume that run)",
-                run_dir.display()
-            );
-        }
         let models = run_dir.join("models");
         std::fs::create_dir_all(&models)
             .with_context(|| format!("creating run folder {}", models.display()))?;
+        // Claimed by creating progress.csv exclusively: of two runs started into one folder, one gets it.
+        let csv = CsvLog::create(&run_dir.join("progress.csv")).map_err(|error| {
+            match error.downcast_ref::<std::io::Error>().map(std::io::Error::kind) {
+                Some(std::io::ErrorKind::AlreadyExists) => anyhow::anyhow!(
+                    "{} already holds a run; choose another --run-name (or --resume that run)",
+                    run_dir.display()
+                ),
+                _ => error,
+            }
+        })?;
         let config_json = serde_json::json!({
             "command_line": std::env::args().collect::<Vec<_>>(),
             "config": config,
@@ -116,39 +134,39 @@ impl Logger {
         let config_path = run_dir.join("config.json");
         std::fs::write(&config_path, serde_json::to_string_pretty(&config_json)? + "\n")
             .with_context(|| format!("writing {}", config_path.display()))?;
-        let csv = CsvLog::create(&run_dir.join("progress.csv"))?;
         log_line(&format!("logging to {}", run_dir.display()));
-        Logger::with(run, run_dir, csv, total_timesteps, 0, 0)
+        Logger::with(run, run_dir, csv, total_timesteps, ResumeAt::default())
     }
 
-    /// Continues the run in `run`'s folder from a checkpoint at `global_step` (with `nr_episodes` episodes
-    /// done): `progress.csv` keeps its rows up to that step, and TensorBoard gets a new event file beside
-    /// the old one (TensorBoard reads a folder's files as one run).
-    pub fn resume(
-        run: &RunArgs,
-        total_timesteps: u64,
-        global_step: u64,
-        nr_episodes: u64,
-    ) -> Result<Logger> {
+    /// Continues the run in `run`'s folder from a checkpoint (see [`ResumeAt`]): `progress.csv` keeps its
+    /// rows up to that step (the resumed run logs the later ones again), and TensorBoard gets a new event
+    /// file beside the old ones that starts with a `SessionLog START` just past that step, so TensorBoard
+    /// drops the old files' later steps (PyTorch's `purge_step`) and, like the CSV, shows each step once.
+    pub fn resume(run: &RunArgs, total_timesteps: u64, at: ResumeAt) -> Result<Logger> {
         let run_dir = run.run_dir();
-        let csv = CsvLog::resume(&run_dir.join("progress.csv"), global_step)?;
-        log_line(&format!("resuming {} at step {global_step}", run_dir.display()));
-        Logger::with(run, run_dir, csv, total_timesteps, global_step, nr_episodes)
+        std::fs::create_dir_all(run_dir.join("models"))
+            .with_context(|| format!("creating {}", run_dir.join("models").display()))?;
+        let csv = CsvLog::resume(&run_dir.join("progress.csv"), at.global_step)?;
+        log_line(&format!("resuming {} at step {}", run_dir.display(), at.global_step));
+        let global_step = at.global_step;
+        let mut logger = Logger::with(run, run_dir, csv, total_timesteps, at)?;
+        if let Some(tensorboard) = &mut logger.tensorboard {
+            tensorboard.write_session_start(global_step + 1)?;
+            tensorboard.flush()?;
+        }
+        Ok(logger)
     }
 
-    /// [`Logger::create`] for a new run, or [`Logger::resume`] for one continued from a checkpoint at
-    /// `resumed = (global_step, nr_episodes)`.
+    /// [`Logger::create`] for a new run, or [`Logger::resume`] for one continued at `resumed`.
     pub fn open(
         run: &RunArgs,
         config: &impl Serialize,
         total_timesteps: u64,
-        resumed: Option<(u64, u64)>,
+        resumed: Option<ResumeAt>,
     ) -> Result<Logger> {
         match resumed {
             None => Logger::create(run, config, total_timesteps),
-            Some((global_step, nr_episodes)) => {
-                Logger::resume(run, total_timesteps, global_step, nr_episodes)
-            }
+            Some(at) => Logger::resume(run, total_timesteps, at),
         }
     }
 
@@ -171,23 +189,26 @@ impl Logger {
         run_dir: PathBuf,
         csv: CsvLog,
         total_timesteps: u64,
-        global_step: u64,
-        nr_episodes: u64,
+        at: ResumeAt,
     ) -> Result<Logger> {
         let tensorboard = if run.track_tb { Some(EventWriter::create(&run_dir)?) } else { None };
         let now = Instant::now();
+        let mut recent_returns = VecDeque::with_capacity(RECENT_EPISODES);
+        let keep = at.recent_returns.len().saturating_sub(RECENT_EPISODES);
+        recent_returns.extend(&at.recent_returns[keep..]);
         Ok(Logger {
             run_dir,
             track_console: run.track_console,
             csv,
             tensorboard,
             pending: BTreeMap::new(),
-            recent_returns: VecDeque::with_capacity(RECENT_EPISODES),
+            recent_returns,
             env_info_tags: Vec::new(),
-            nr_episodes,
+            nr_episodes: at.nr_episodes,
             total_timesteps,
             started: now,
-            last_write: (now, global_step),
+            last_write: (now, at.global_step),
+            last_row: None,
         })
     }
 
@@ -243,6 +264,16 @@ impl Logger {
         }
     }
 
+    /// The returns of the last 100 training episodes, oldest first (what a checkpoint keeps).
+    pub fn recent_returns(&self) -> Vec<f64> {
+        self.recent_returns.iter().copied().collect()
+    }
+
+    /// The step of the last row this logger wrote, if it wrote one.
+    pub fn last_row(&self) -> Option<u64> {
+        self.last_row
+    }
+
     /// Mean return of the last 100 training episodes, once there is one.
     pub fn recent_return(&self) -> Option<f64> {
         (!self.recent_returns.is_empty())
@@ -292,6 +323,7 @@ impl Logger {
             tensorboard.flush()?;
         }
         self.last_write = (now, global_step);
+        self.last_row = Some(global_step);
         Ok(())
     }
 

@@ -65,14 +65,25 @@ pub struct EventWriter {
 }
 
 impl EventWriter {
-    /// Creates `events.out.tfevents.<unix seconds>.<hostname>` in `dir`.
+    /// Creates `events.out.tfevents.<unix seconds>.<hostname>` in `dir` (with `.<n>` appended when a file of
+    /// that name exists: a resume in the same second; the names still sort in the order written).
     pub fn create(dir: &Path) -> Result<EventWriter> {
         let seconds = wall_time() as u64;
         let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
             .map(|h| h.trim().to_string())
             .unwrap_or_else(|_| "localhost".into());
-        let path = dir.join(format!("events.out.tfevents.{seconds:010}.{host}"));
-        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let base = format!("events.out.tfevents.{seconds:010}.{host}");
+        let (mut path, mut n) = (dir.join(&base), 0);
+        let file = loop {
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(file) => break file,
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    n += 1;
+                    path = dir.join(format!("{base}.{n}"));
+                }
+                Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
+            }
+        };
         let mut writer = EventWriter { path, file: BufWriter::new(file), scratch: Vec::new() };
         let mut version = Vec::new();
         put_bytes(&mut version, 3, b"brain.Event:2");
@@ -101,6 +112,16 @@ impl EventWriter {
         }
         let mut rest = Vec::with_capacity(summary.len() + 4);
         put_bytes(&mut rest, 5, &summary);
+        self.write_record(&event(step as i64, &rest))
+    }
+
+    /// Writes `SessionLog { status: START }` at `step` (Event field 7, SessionLog's status field 1): on
+    /// reading it, TensorBoard discards the events of earlier files at this step or later, which a resumed
+    /// run logs again.
+    pub fn write_session_start(&mut self, step: u64) -> Result<()> {
+        const START: u8 = 1;
+        let mut rest = Vec::with_capacity(4);
+        put_bytes(&mut rest, 7, &[0x08, START]);
         self.write_record(&event(step as i64, &rest))
     }
 

@@ -11,6 +11,7 @@
 pub mod flags;
 mod off_policy;
 mod on_policy;
+pub mod stop;
 mod training;
 
 pub use off_policy::OffPolicyEnv;
@@ -75,11 +76,19 @@ pub struct RunnerArgs {
     pub threads: Option<u64>,
 }
 
-/// Runs `main`'s body and turns an error into `error: <chain>` on stderr and exit status 1.
+/// Runs `main`'s body and turns an error into `error: <chain>` on stderr and exit status 1; a run a
+/// signal stopped (see [`stop`]) says `stopped: ...` and exits with [`stop::STOPPED_EXIT_STATUS`].
 pub fn exit_on_error(result: Result<()>) {
-    if let Err(error) = result {
-        eprintln!("error: {error:#}");
-        std::process::exit(1);
+    match result {
+        Ok(()) => {}
+        Err(error) if error.downcast_ref::<stop::Stopped>().is_some() => {
+            crate::logging::log_line(&format!("stopped: {error}"));
+            std::process::exit(stop::STOPPED_EXIT_STATUS);
+        }
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            std::process::exit(1);
+        }
     }
 }
 

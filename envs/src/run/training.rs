@@ -1,10 +1,11 @@
 //! [`Training`]: a run's counters, logger, schedule and saved models.
 
+use super::stop::{self, Stopped};
 use super::{check_losses, evaluate, mean, stopped_by_env, Every};
 use crate::checkpoint::{
     Checkpointed, Counters, Latest, ModelInfo, NoExtras, ReplayColumns, Restored, TrainingState,
 };
-use crate::logging::{log_line, Logger, RunArgs};
+use crate::logging::{log_line, Logger, ResumeAt, RunArgs};
 use crate::nn::Adam;
 use crate::replay_buffer::ReplayBuffer;
 use crate::{Env, EnvArgs, EnvSpec, VecStep};
@@ -44,7 +45,9 @@ pub struct Training {
 }
 
 impl Training {
-    /// A new run folder, or (`resumed`) the run continued from its checkpoint. What it needs besides the
+    /// A new run folder, or (`resumed`) the run continued from its checkpoint; with `--resume` and no
+    /// checkpoint yet, the run starts again in its folder. From here on SIGINT, SIGTERM and SIGUSR1 stop
+    /// the run after the current step, saved and resumable (see [`stop`]). What it needs besides the
     /// algorithm's name, hyperparameters (what saved models record) and env comes from the config by the
     /// contract's names: the run folder (`runs_dir`, `project_name`, `exp_name`, `run_name`, `track_*`),
     /// `total_timesteps`, `logging_frequency` (absent: every step), `save_latest_frequency`,
@@ -65,7 +68,18 @@ impl Training {
             serde_json::from_value(flags.clone()).context("the config's run folder flags")?;
         let env: EnvArgs =
             serde_json::from_value(flags.clone()).context("the config's env flags")?;
+        stop::watch_signals()?;
         let resumed = resumed.map(|r| &r.state);
+        let resume_at = match (resumed, flags["resume"].is_string()) {
+            (Some(state), _) => Some(ResumeAt {
+                global_step: state.global_step,
+                nr_episodes: state.nr_episodes,
+                recent_returns: state.recent_returns.clone(),
+            }),
+            // `--resume` of a run stopped before its first checkpoint: it starts again in its folder.
+            (None, true) => Some(ResumeAt::default()),
+            (None, false) => None,
+        };
         let counters = resumed.map_or(
             Counters {
                 global_step: 0,
@@ -75,12 +89,7 @@ impl Training {
             },
             TrainingState::counters,
         );
-        let logger = Logger::open(
-            &run,
-            config,
-            total_timesteps,
-            resumed.map(|s| (s.global_step, s.nr_episodes)),
-        )?;
+        let logger = Logger::open(&run, config, total_timesteps, resume_at)?;
         let step = counters.global_step;
         let evaluation_frequency = number("evaluation_frequency", -1);
         // Evaluation runs on its own copy (for `--env socket`, one more client on port + nr_envs).
@@ -133,9 +142,18 @@ impl Training {
         self.counters.global_step
     }
 
-    /// Whether the run has env steps left (and the env has not failed).
+    /// Whether the run has env steps left (and the env has not failed, and no signal asked it to stop).
     pub fn running(&self) -> bool {
-        self.counters.global_step < self.total_timesteps && self.env_failure.is_none()
+        self.counters.global_step < self.total_timesteps
+            && self.env_failure.is_none()
+            && stop::stop_requested().is_none()
+    }
+
+    /// The signal that stopped the run before its end, if one did.
+    fn stopped_by(&self) -> Option<&'static str> {
+        let unfinished =
+            self.counters.global_step < self.total_timesteps && self.env_failure.is_none();
+        stop::stop_requested().filter(|_| unfinished)
     }
 
     /// The learning rate `initial` decayed linearly to 0 over the run, at the current step.
@@ -243,7 +261,8 @@ impl Training {
     }
 
     /// [`Training::save_latest`] with what else the algorithm keeps: `model_extras` in the model's
-    /// config.json, `state_extras` in the training state, `replay_columns` beside the buffer's rows.
+    /// config.json, `state_extras` in the training state, `replay_columns` beside the buffer's rows. A run a
+    /// signal stopped is saved even with `--save-model false`, so that it can be resumed.
     pub fn save_latest_with(
         &self,
         agent: &mut impl Checkpointed,
@@ -251,7 +270,7 @@ impl Training {
         (buffer, replay_columns): (Option<&ReplayBuffer>, ReplayColumns),
         (model_extras, state_extras): (impl Serialize, impl Serialize),
     ) -> Result<()> {
-        if !self.save_model {
+        if !self.save_model && self.stopped_by().is_none() {
             return Ok(());
         }
         let (vars, info) = (agent.variables(), self.model_info(model_extras));
@@ -262,6 +281,7 @@ impl Training {
             optimizers: &optimizers,
             info: &info,
             counters: self.counters,
+            recent_returns: &self.logger.recent_returns(),
             rng,
             replay_buffer: buffer.filter(|_| self.save_replay_buffer),
             replay_columns,
@@ -291,9 +311,17 @@ impl Training {
         Ok(())
     }
 
-    /// The end of the run: `done`, the mean return of the last 10 episodes and the run folder, or the env's
-    /// failure and how to resume.
-    pub fn finish(self) -> Result<()> {
+    /// The end of the run: `done`, the mean return of the last 10 episodes and the run folder; or the env's
+    /// failure and how to resume; or, for a run a signal stopped (after the loop saved it), a last log row
+    /// at the step it stopped and [`Stopped`].
+    pub fn finish(mut self) -> Result<()> {
+        if let Some(signal) = self.stopped_by() {
+            if self.logger.last_row() != Some(self.counters.global_step) {
+                self.write_log(&[("steps/nr_updates", self.counters.nr_updates as f64)])?;
+            }
+            let run_dir = self.logger.run_dir().to_path_buf();
+            return Err(Stopped { signal, global_step: self.counters.global_step, run_dir }.into());
+        }
         let (steps, updates, run_dir) =
             (self.counters.global_step, self.counters.nr_updates, self.logger.run_dir());
         if let Some(error) = self.env_failure {
