@@ -211,11 +211,13 @@ def logged_steps(run_dir):
         return []
 
 
-def prepare_all(spec, build):
+def prepare_all(spec, build, check=lambda: None):
+    """The study's runs with their folders written; every run's flags are checked by its binary, and
+    `check` is called, before any folder is written."""
     binary = binary_path(spec, build)
     runs = all_runs(spec, binary)
-    # Every run's flags are checked by its binary before any folder is written.
     configs = [run.show_config() for run in runs]
+    check()
     for run, config in zip(runs, configs):
         run.prepare(config)
     return runs
@@ -332,9 +334,12 @@ def batch_script(spec, runs):
 
 def sweep_slurm(spec, dry_run, build):
     sbatch = shutil.which("sbatch")
-    if not dry_run and sbatch is None:
-        raise SpecError("sbatch not found: run this on a Slurm login node (or `scripts/slurm-local start` here), or use --dry-run to see the script")
-    runs = prepare_all(spec, build)
+
+    def sbatch_present():
+        if not dry_run and sbatch is None:
+            raise SpecError("sbatch not found: run this on a Slurm login node (or `scripts/slurm-local start` here), or use --dry-run to see the script")
+
+    runs = prepare_all(spec, build, sbatch_present)
     todo = [r for r in runs if run_state(r.dir) != "finished"]
     if not todo:
         print(f"sweep: all {len(runs)} runs are finished; nothing to submit")

@@ -1,0 +1,379 @@
+//! `scripts/sweep`: a study of seeds x a hyperparameter grid run on this machine and on a real single-node
+//! Slurm cluster (`scripts/slurm-local start`, Debian's slurm-wlm and munge), resumed after Ctrl-C and after
+//! `scontrol requeue`, and reported (the table's means checked against the runs' own progress.csv).
+
+use rlx_tests::{binary, wait_or_kill, workspace_root};
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::Once;
+use std::time::{Duration, Instant};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rlx-sweep-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A Pendulum study of SAC at 16 units: 2 learning rates x 2 seeds, `total` steps each.
+fn write_spec(dir: &Path, project: &str, total: u64, extra: &str) -> PathBuf {
+    let spec = format!(
+        r#"project = "{project}"
+algorithm = "sac"
+env = "Pendulum-v1"
+seeds = [1, 2]
+runs-dir = "{runs}"
+[flags]
+total-timesteps = {total}
+learning-starts = 300
+nr-hidden-units = 16
+batch-size = 32
+logging-frequency = 100
+save-latest-frequency = 500
+[grid]
+learning-rate = [3e-4, 1e-3]
+{extra}"#,
+        runs = dir.join("runs").display()
+    );
+    let path = dir.join(format!("{project}.toml"));
+    std::fs::write(&path, spec).unwrap();
+    path
+}
+
+fn sweep(args: &[&str]) -> Command {
+    // The binary the sweep runs (target/release/sac), built in this test's profile.
+    binary("sac", "sac");
+    let mut command = Command::new(workspace_root().join("scripts/sweep"));
+    command.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+    command
+}
+
+fn sweep_output(args: &[&str], limit: Duration) -> Output {
+    wait_or_kill(sweep(args).spawn().unwrap(), limit)
+}
+
+fn text(output: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    )
+}
+
+/// progress.csv as column -> cells.
+fn progress(run_dir: &Path) -> BTreeMap<String, Vec<String>> {
+    let mut reader = csv::Reader::from_path(run_dir.join("progress.csv")).unwrap();
+    let header: Vec<String> = reader.headers().unwrap().iter().map(String::from).collect();
+    let mut columns: BTreeMap<String, Vec<String>> =
+        header.iter().map(|h| (h.clone(), Vec::new())).collect();
+    for record in reader.records() {
+        for (name, cell) in header.iter().zip(record.unwrap().iter()) {
+            columns.get_mut(name).unwrap().push(cell.to_string());
+        }
+    }
+    columns
+}
+
+fn steps(run_dir: &Path) -> Vec<u64> {
+    progress(run_dir)["global_step"].iter().map(|s| s.parse().unwrap()).collect()
+}
+
+fn run_dirs(project: &Path) -> Vec<PathBuf> {
+    ["learning-rate=0.0003", "learning-rate=0.001"]
+        .iter()
+        .flat_map(|e| [1, 2].map(|seed| project.join(e).join(format!("seed-{seed}"))))
+        .collect()
+}
+
+/// Every run ran to `total` with each step logged once, in order.
+fn assert_finished(project: &Path, total: u64) {
+    for run_dir in run_dirs(project) {
+        let steps = steps(&run_dir);
+        assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: {steps:?}", run_dir.display());
+        assert_eq!(steps.last(), Some(&total), "{}", run_dir.display());
+    }
+}
+
+/// The report's table (report.csv) against the runs' own progress.csv: per experiment the mean and sample
+/// standard deviation of the last `rollout/episode_return_last_100`, best first; and a PNG of the curves.
+fn assert_report(project: &Path) {
+    let output = sweep_output(&["report", project.to_str().unwrap()], Duration::from_secs(120));
+    assert!(output.status.success(), "{}", text(&output));
+    let mut reader = csv::Reader::from_path(project.join("report.csv")).unwrap();
+    let rows: Vec<csv::StringRecord> = reader.records().map(Result::unwrap).collect();
+    assert_eq!(rows.len(), 2, "one row per experiment");
+    let mut means = Vec::new();
+    for row in &rows {
+        let finals: Vec<f64> = [1, 2]
+            .iter()
+            .map(|seed| {
+                let run = project.join(&row[0]).join(format!("seed-{seed}"));
+                progress(&run)["rollout/episode_return_last_100"].last().unwrap().parse().unwrap()
+            })
+            .collect();
+        let mean = (finals[0] + finals[1]) / 2.0;
+        let std = ((finals[0] - mean).powi(2) + (finals[1] - mean).powi(2)).sqrt(); // n - 1 = 1
+        assert_eq!(&row[1], "2");
+        let (reported_mean, reported_std): (f64, f64) =
+            (row[2].parse().unwrap(), row[3].parse().unwrap());
+        assert!((reported_mean - mean).abs() < 1e-9, "{}: {reported_mean} vs {mean}", &row[0]);
+        assert!((reported_std - std).abs() < 1e-9, "{}: {reported_std} vs {std}", &row[0]);
+        assert_eq!(&row[4], "1500");
+        means.push(mean);
+    }
+    assert!(means[0] >= means[1], "best first: {means:?}");
+    assert!(text(&output).contains("learning-rate=0.001"), "{}", text(&output));
+    let png = std::fs::read(project.join("report.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000, "a PNG with curves");
+}
+
+#[test]
+fn a_local_sweep_runs_skips_finished_runs_and_reports() {
+    let dir = temp_dir("local");
+    let spec = write_spec(&dir, "local", 1500, "");
+    let spec = spec.to_str().unwrap();
+    let output =
+        sweep_output(&["local", spec, "--jobs", "2", "--no-build"], Duration::from_secs(300));
+    assert!(output.status.success(), "{}", text(&output));
+    let project = dir.join("runs/local");
+    assert_finished(&project, 1500);
+    // Run again: nothing left to do.
+    let again =
+        sweep_output(&["local", spec, "--jobs", "2", "--no-build"], Duration::from_secs(60));
+    assert!(text(&again).contains("4 finished, 0 to run"), "{}", text(&again));
+    assert_report(&project);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Ctrl-C (SIGINT to the sweep's whole process group, as a terminal sends it) stops every run after its
+/// step, saved; the same command again resumes them to the end.
+#[test]
+fn a_local_sweep_stopped_by_ctrl_c_resumes_when_run_again() {
+    let dir = temp_dir("ctrl-c");
+    let spec = write_spec(&dir, "ctrl-c", 20_000, "");
+    let spec = spec.to_str().unwrap();
+    let child =
+        sweep(&["local", spec, "--jobs", "2", "--no-build"]).process_group(0).spawn().unwrap();
+    let project = dir.join("runs/ctrl-c");
+    let first = project.join("learning-rate=0.0003/seed-1/models/latest/training_state.json");
+    let started = Instant::now();
+    while !first.exists() {
+        assert!(started.elapsed() < Duration::from_secs(120), "no checkpoint within 2 minutes");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let group = format!("-{}", child.id());
+    assert!(Command::new("kill").args(["-s", "INT", "--", &group]).status().unwrap().success());
+    let output = wait_or_kill(child, Duration::from_secs(60));
+    assert_eq!(output.status.code(), Some(1), "{}", text(&output));
+    assert!(text(&output).contains("2 run(s) stopped, saved"), "{}", text(&output));
+    let log =
+        std::fs::read_to_string(project.join("learning-rate=0.0003/seed-1/sweep.log")).unwrap();
+    assert!(log.contains("stopped: SIGINT at step"), "{log}");
+
+    let output =
+        sweep_output(&["local", spec, "--jobs", "2", "--no-build"], Duration::from_secs(600));
+    assert!(output.status.success(), "{}", text(&output));
+    assert!(text(&output).contains("0 finished, 4 to run"), "{}", text(&output));
+    for run_dir in run_dirs(&project) {
+        let steps = steps(&run_dir);
+        assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: {steps:?}", run_dir.display());
+        assert_eq!(steps.last(), Some(&20_000));
+    }
+    let log =
+        std::fs::read_to_string(project.join("learning-rate=0.0003/seed-1/sweep.log")).unwrap();
+    assert!(log.contains("resumed from"), "{log}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_specs_are_refused_before_anything_runs() {
+    let dir = temp_dir("bad");
+    let cases: [(&str, &str, &str); 5] = [
+        ("algorithm", "algorithm = \"sac\"", "algorithm = \"sak\""),
+        ("flag", "batch-size = 32", "batch-sise = 32"),
+        ("value", "batch-size = 32", "batch-size = -32"),
+        ("no-seeds", "seeds = [1, 2]", "seeds = []"),
+        ("reserved", "batch-size = 32", "seed = 3"),
+    ];
+    let expected = [
+        "unknown algorithm 'sak'",
+        "refused its flags: error: unexpected argument '--batch-sise'",
+        "refused its flags",
+        "`seeds` must be a non-empty list",
+        "`seed` is set by the sweep",
+    ];
+    for ((name, from, to), expected) in cases.iter().zip(expected) {
+        let good = std::fs::read_to_string(write_spec(&dir, name, 1500, "")).unwrap();
+        let path = dir.join(format!("{name}.toml"));
+        std::fs::write(&path, good.replace(from, to)).unwrap();
+        for mode in ["local", "slurm"] {
+            let output = sweep_output(
+                &[mode, path.to_str().unwrap(), "--no-build"],
+                Duration::from_secs(60),
+            );
+            let text = text(&output);
+            assert_eq!(output.status.code(), Some(2), "{name} {mode}: {text}");
+            assert!(text.starts_with("sweep: ") && text.contains(expected), "{name}: {text}");
+            assert!(!text.contains("Traceback"), "{text}");
+            assert!(!dir.join("runs").join(name).exists(), "{name}: nothing written");
+        }
+    }
+    // sbatch missing (a machine that is not a Slurm login node): said before anything is written.
+    let spec = write_spec(&dir, "no-sbatch", 1500, "");
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    for tool in ["bash", "dirname", "python3"] {
+        let path = Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().unwrap();
+        let path = String::from_utf8_lossy(&path.stdout).trim().to_string();
+        std::os::unix::fs::symlink(path, bin.join(tool)).unwrap();
+    }
+    let output =
+        sweep(&["slurm", spec.to_str().unwrap(), "--no-build"]).env("PATH", &bin).output().unwrap();
+    assert_eq!(output.status.code(), Some(2), "{}", text(&output));
+    assert!(text(&output).contains("sbatch not found"), "{}", text(&output));
+    assert!(!dir.join("runs/no-sbatch").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+static CLUSTER: Once = Once::new();
+
+/// The single-node cluster, started once per test process (installed with apt when missing).
+fn cluster() {
+    CLUSTER.call_once(|| {
+        let output = Command::new(workspace_root().join("scripts/slurm-local"))
+            .arg("start")
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "scripts/slurm-local start failed: {}", text(&output));
+    });
+}
+
+fn submit(spec: &Path) -> String {
+    let output =
+        sweep_output(&["slurm", spec.to_str().unwrap(), "--no-build"], Duration::from_secs(60));
+    assert!(output.status.success(), "{}", text(&output));
+    String::from_utf8_lossy(&output.stdout).lines().last().unwrap().trim().to_string()
+}
+
+/// Waits (at most `limit`) until the job array has left the queue.
+fn wait_for_job(job: &str, limit: Duration) {
+    let started = Instant::now();
+    loop {
+        let queue = Command::new("squeue").args(["-h", "-j", job, "-o", "%i %T"]).output().unwrap();
+        let queue = String::from_utf8_lossy(&queue.stdout).to_string();
+        if queue.trim().is_empty() {
+            return;
+        }
+        assert!(started.elapsed() < limit, "job {job} still queued after {limit:?}: {queue}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
+#[test]
+fn a_slurm_sweep_runs_every_task_and_reports() {
+    cluster();
+    let dir = temp_dir("slurm");
+    let spec = write_spec(&dir, "slurm", 1500, "[slurm]\ncpus-per-task = 1\ntime = \"00:10:00\"\n");
+    let dry = sweep_output(
+        &["slurm", spec.to_str().unwrap(), "--dry-run", "--no-build"],
+        Duration::from_secs(60),
+    );
+    let script = String::from_utf8_lossy(&dry.stdout).to_string();
+    for line in [
+        "#SBATCH --array=0-3",
+        "#SBATCH --requeue",
+        "#SBATCH --signal=B:USR1@120",
+        "#SBATCH --time=00:10:00",
+        "--resume",
+    ] {
+        assert!(script.contains(line), "{line} missing from:\n{script}");
+    }
+    let job = submit(&spec);
+    wait_for_job(&job, Duration::from_secs(300));
+    let project = dir.join("runs/slurm");
+    assert_finished(&project, 1500);
+    assert_report(&project);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `scontrol requeue` of a running task after its first checkpoint: Slurm sends SIGTERM, the run stops
+/// saved, the requeued task resumes it (counters continue) and progress.csv holds every step once.
+#[test]
+fn a_requeued_slurm_task_resumes_its_run() {
+    cluster();
+    let dir = temp_dir("requeue");
+    let spec = dir.join("requeue.toml");
+    std::fs::write(
+        &spec,
+        format!(
+            r#"project = "requeue"
+algorithm = "sac"
+env = "Pendulum-v1"
+seeds = [1]
+runs-dir = "{}"
+[flags]
+total-timesteps = 12000
+learning-starts = 300
+nr-hidden-units = 16
+batch-size = 32
+logging-frequency = 500
+save-latest-frequency = 500
+save-replay-buffer = true
+[slurm]
+cpus-per-task = 1
+"#,
+            dir.join("runs").display()
+        ),
+    )
+    .unwrap();
+    let job = submit(&spec);
+    let run_dir = dir.join("runs/requeue/base/seed-1");
+    rlx_tests::wait_for_checkpoint(&run_dir, 500);
+    let task = format!("{job}_0");
+    let requeue = Command::new("scontrol").args(["requeue", &task]).output().unwrap();
+    assert!(requeue.status.success(), "{}", text(&requeue));
+    // Slurm holds a requeued job back for two minutes (pending, reason BeginTime); let it start now.
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(60) {
+        let state =
+            Command::new("squeue").args(["-h", "-j", &task, "-o", "%T:%r"]).output().unwrap();
+        let state = String::from_utf8_lossy(&state.stdout).trim().to_string();
+        if state == "PENDING:BeginTime" {
+            let update = format!("JobId={task}");
+            Command::new("scontrol").args(["update", &update, "StartTime=now"]).output().unwrap();
+        } else if state.starts_with("RUNNING") || state.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    wait_for_job(&job, Duration::from_secs(300));
+    let log = std::fs::read_to_string(run_dir.join("sweep.log")).unwrap();
+    assert!(log.contains("stopped: SIGTERM at step"), "{log}");
+    assert!(log.contains("restart 1"), "{log}");
+    let stopped_at: u64 = log
+        .split("stopped: SIGTERM at step ")
+        .nth(1)
+        .unwrap()
+        .split(':')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        log.contains(&format!(
+            "resumed from {}/models/latest at step {stopped_at}",
+            run_dir.display()
+        )),
+        "{log}"
+    );
+    let steps = steps(&run_dir);
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "each step once: {steps:?}");
+    assert_eq!(steps.last(), Some(&12_000));
+    // With the replay buffer saved, the resumed run updates at every step: as many updates as one
+    // uninterrupted run (12000 - 300).
+    let done = log.lines().find(|l| l.contains("done: ")).unwrap();
+    assert!(done.contains("done: 12000 steps, 11700 updates"), "{done}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
