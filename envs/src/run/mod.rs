@@ -61,7 +61,9 @@ pub struct RunnerArgs {
     pub load_model: Option<PathBuf>,
     /// Continue a stopped run (its folder, e.g. runs/p/e/r) from its `models/latest` checkpoint: weights,
     /// Adam moments, step counters and random state, and what else the algorithm saves (normalisation
-    /// statistics; the replay buffer, with `--save-replay-buffer`).
+    /// statistics; the replay buffer, with `--save-replay-buffer`). A run with no checkpoint yet starts
+    /// from step 0 with its saved configuration. SIGINT, SIGTERM or SIGUSR1 stop a run after its current
+    /// step with models/latest written and exit status 75.
     #[arg(long, conflicts_with = "load_model")]
     pub resume: Option<PathBuf>,
     /// Deterministic episodes that `--mode test` runs.
