@@ -334,17 +334,16 @@ cpus-per-task = 1
     let task = format!("{job}_0");
     let requeue = Command::new("scontrol").args(["requeue", &task]).output().unwrap();
     assert!(requeue.status.success(), "{}", text(&requeue));
-    // Slurm holds a requeued job back for two minutes (pending, reason BeginTime); let it start now.
+    // Until the task runs again: Slurm holds a requeued job back for two minutes (pending, reason
+    // BeginTime), so let it start now once it is in that state.
     let started = Instant::now();
-    while started.elapsed() < Duration::from_secs(60) {
+    while !std::fs::read_to_string(run_dir.join("sweep.log")).unwrap().contains("restart 1") {
+        assert!(started.elapsed() < Duration::from_secs(200), "the requeued task never restarted");
         let state =
             Command::new("squeue").args(["-h", "-j", &task, "-o", "%T:%r"]).output().unwrap();
-        let state = String::from_utf8_lossy(&state.stdout).trim().to_string();
-        if state == "PENDING:BeginTime" {
+        if String::from_utf8_lossy(&state.stdout).trim() == "PENDING:BeginTime" {
             let update = format!("JobId={task}");
             Command::new("scontrol").args(["update", &update, "StartTime=now"]).output().unwrap();
-        } else if state.starts_with("RUNNING") || state.is_empty() {
-            break;
         }
         std::thread::sleep(Duration::from_millis(300));
     }
