@@ -279,7 +279,8 @@ BATCH_TEMPLATE = """#!/bin/bash
 # to this shell only (B:), the trap passes it on, the run saves and exits 75, and the task requeues itself.
 # A requeue, cancel, preemption or the limit itself sends TERM to every process of the job, the trainer
 # included: this shell must not pass that one on (a second signal makes the trainer exit at once, unsaved),
-# only outlive it to see the trainer's status.
+# only outlive it. Slurm requeues a requeued or preempted job itself, and a cancelled one must stay
+# cancelled, so the task requeues itself only after the time-limit warning.
 set -u
 runs=(
 {run_list}
@@ -288,7 +289,8 @@ run_dir="${{runs[$SLURM_ARRAY_TASK_ID]}}"
 echo "sweep: task $SLURM_ARRAY_TASK_ID (job $SLURM_JOB_ID, restart ${{SLURM_RESTART_COUNT:-0}}) on $(hostname): $run_dir" >> "$run_dir/sweep.log"
 {binary} --resume "$run_dir" --threads "${{SLURM_CPUS_PER_TASK:-1}}" >> "$run_dir/sweep.log" 2>&1 &
 trainer=$!
-trap 'kill -s USR1 "$trainer" 2>/dev/null' USR1
+warned=0
+trap 'warned=1; kill -s USR1 "$trainer" 2>/dev/null' USR1
 trap ':' TERM INT
 while :; do
   wait "$trainer"
@@ -302,8 +304,8 @@ while :; do
   fi
   break
 done
-if [ "$status" -eq {stopped} ]; then
-  echo "sweep: stopped and saved; requeueing" >> "$run_dir/sweep.log"
+if [ "$status" -eq {stopped} ] && [ "$warned" = 1 ]; then
+  echo "sweep: stopped ahead of the time limit and saved; requeueing" >> "$run_dir/sweep.log"
   scontrol requeue "$SLURM_JOB_ID" || true
 fi
 exit "$status"

@@ -298,17 +298,15 @@ fn a_slurm_sweep_runs_every_task_and_reports() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `scontrol requeue` of a running task after its first checkpoint: Slurm sends SIGTERM, the run stops
-/// saved, the requeued task resumes it (counters continue) and progress.csv holds every step once.
-#[test]
-fn a_requeued_slurm_task_resumes_its_run() {
-    cluster();
-    let dir = temp_dir("requeue");
-    let spec = dir.join("requeue.toml");
+/// Submits a one-run study (12000 steps, a checkpoint every 500 with the replay buffer) and waits for its
+/// first checkpoint; returns the array task's id and the run folder.
+fn submit_one_run_after_its_first_checkpoint(dir: &Path) -> (String, String, PathBuf) {
+    let spec = dir.join("one.toml");
+    let runs = dir.join("runs");
     std::fs::write(
         &spec,
         format!(
-            r#"project = "requeue"
+            r#"project = "one"
 algorithm = "sac"
 env = "Pendulum-v1"
 seeds = [1]
@@ -324,55 +322,123 @@ save-replay-buffer = true
 [slurm]
 cpus-per-task = 1
 "#,
-            dir.join("runs").display()
+            runs.display()
         ),
     )
     .unwrap();
     let job = submit(&spec);
-    let run_dir = dir.join("runs/requeue/base/seed-1");
+    let run_dir = runs.join("one/base/seed-1");
     rlx_tests::wait_for_checkpoint(&run_dir, 500);
-    let task = format!("{job}_0");
-    let requeue = Command::new("scontrol").args(["requeue", &task]).output().unwrap();
-    assert!(requeue.status.success(), "{}", text(&requeue));
-    // Until the task runs again: Slurm holds a requeued job back for two minutes (pending, reason
-    // BeginTime), so let it start now once it is in that state.
+    (job.clone(), format!("{job}_0"), run_dir)
+}
+
+fn log_of(run_dir: &Path) -> String {
+    std::fs::read_to_string(run_dir.join("sweep.log")).unwrap()
+}
+
+/// Waits until the requeued `task` runs again. Slurm holds a requeued job back for two minutes (pending,
+/// reason BeginTime), so this lets it start sooner once it is in that state; not at once: slurmd refuses
+/// to launch a job whose credential is from the same second as the revocation of its previous run's ("Job
+/// credential revoked", and the job ends failed), so 3 s later.
+fn start_requeued_task(task: &str, run_dir: &Path) {
     let started = Instant::now();
-    while !std::fs::read_to_string(run_dir.join("sweep.log")).unwrap().contains("restart 1") {
-        assert!(started.elapsed() < Duration::from_secs(200), "the requeued task never restarted");
+    let mut held_since = None;
+    while !log_of(run_dir).contains("restart 1") {
+        assert!(
+            started.elapsed() < Duration::from_secs(200),
+            "never restarted:\n{}",
+            log_of(run_dir)
+        );
         let state =
-            Command::new("squeue").args(["-h", "-j", &task, "-o", "%T:%r"]).output().unwrap();
+            Command::new("squeue").args(["-h", "-j", task, "-o", "%T:%r"]).output().unwrap();
         if String::from_utf8_lossy(&state.stdout).trim() == "PENDING:BeginTime" {
-            let update = format!("JobId={task}");
-            Command::new("scontrol").args(["update", &update, "StartTime=now"]).output().unwrap();
+            let since = *held_since.get_or_insert_with(Instant::now);
+            if since.elapsed() > Duration::from_secs(3) {
+                let update = format!("JobId={task}");
+                Command::new("scontrol")
+                    .args(["update", &update, "StartTime=now"])
+                    .output()
+                    .unwrap();
+            }
         }
         std::thread::sleep(Duration::from_millis(300));
     }
-    wait_for_job(&job, Duration::from_secs(300));
-    let log = std::fs::read_to_string(run_dir.join("sweep.log")).unwrap();
-    assert!(log.contains("stopped: SIGTERM at step"), "{log}");
-    assert!(log.contains("restart 1"), "{log}");
+}
+
+/// The run stopped on `signal`, was resumed from the step it stopped at and finished with every step logged
+/// once and, its replay buffer saved, as many updates as an uninterrupted run (12000 - 300).
+fn assert_resumed_after(signal: &str, run_dir: &Path) {
+    let log = log_of(run_dir);
+    let stop = format!("stopped: {signal} at step ");
     let stopped_at: u64 = log
-        .split("stopped: SIGTERM at step ")
+        .split(&stop)
         .nth(1)
-        .unwrap()
+        .unwrap_or_else(|| panic!("no `{stop}` in:\n{log}"))
         .split(':')
         .next()
         .unwrap()
         .parse()
         .unwrap();
-    assert!(
-        log.contains(&format!(
-            "resumed from {}/models/latest at step {stopped_at}",
-            run_dir.display()
-        )),
-        "{log}"
-    );
-    let steps = steps(&run_dir);
+    let resumed = format!("resumed from {}/models/latest at step {stopped_at}", run_dir.display());
+    assert!(log.contains(&resumed), "{log}");
+    let steps = steps(run_dir);
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "each step once: {steps:?}");
     assert_eq!(steps.last(), Some(&12_000));
-    // With the replay buffer saved, the resumed run updates at every step: as many updates as one
-    // uninterrupted run (12000 - 300).
     let done = log.lines().find(|l| l.contains("done: ")).unwrap();
     assert!(done.contains("done: 12000 steps, 11700 updates"), "{done}");
+}
+
+/// `scontrol requeue` of a running task after its first checkpoint: Slurm sends SIGTERM to the job's
+/// processes, the run stops saved, and the task Slurm requeued resumes it.
+#[test]
+fn a_requeued_slurm_task_resumes_its_run() {
+    cluster();
+    let dir = temp_dir("requeue");
+    let (job, task, run_dir) = submit_one_run_after_its_first_checkpoint(&dir);
+    let requeue = Command::new("scontrol").args(["requeue", &task]).output().unwrap();
+    assert!(requeue.status.success(), "{}", text(&requeue));
+    start_requeued_task(&task, &run_dir);
+    wait_for_job(&job, Duration::from_secs(300));
+    assert_resumed_after("SIGTERM", &run_dir);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The warning ahead of the time limit (`--signal=B:USR1@120`; sent here by hand with `scancel --signal
+/// USR1 --batch`): the batch shell passes it to the run, which stops saved, and the task requeues itself.
+#[test]
+fn a_task_warned_of_its_time_limit_requeues_itself_and_resumes() {
+    cluster();
+    let dir = temp_dir("time-limit");
+    let (job, task, run_dir) = submit_one_run_after_its_first_checkpoint(&dir);
+    let warn =
+        Command::new("scancel").args(["--signal", "USR1", "--batch", &task]).output().unwrap();
+    assert!(warn.status.success(), "{}", text(&warn));
+    start_requeued_task(&task, &run_dir);
+    wait_for_job(&job, Duration::from_secs(300));
+    assert!(log_of(&run_dir).contains("ahead of the time limit and saved; requeueing"));
+    assert_resumed_after("SIGUSR1", &run_dir);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `scancel`: the run stops saved (resumable by a later `sweep slurm`), and the task stays cancelled.
+#[test]
+fn a_cancelled_task_stays_cancelled_and_resumable() {
+    cluster();
+    let dir = temp_dir("cancel");
+    let (job, task, run_dir) = submit_one_run_after_its_first_checkpoint(&dir);
+    let cancel = Command::new("scancel").arg(&task).output().unwrap();
+    assert!(cancel.status.success(), "{}", text(&cancel));
+    wait_for_job(&job, Duration::from_secs(60));
+    std::thread::sleep(Duration::from_secs(3));
+    let log = log_of(&run_dir);
+    assert!(log.contains("stopped: SIGTERM at step"), "{log}");
+    assert!(!log.contains("requeueing") && !log.contains("restart 1"), "{log}");
+    let queue = Command::new("squeue").args(["-h", "-j", &job]).output().unwrap();
+    assert!(String::from_utf8_lossy(&queue.stdout).trim().is_empty(), "still queued");
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("models/latest/training_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(state["global_step"].as_u64().unwrap() >= 500);
     std::fs::remove_dir_all(&dir).unwrap();
 }
