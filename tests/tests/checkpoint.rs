@@ -98,6 +98,9 @@ fn a_run_killed_at_random_moments_always_resumes_with_its_counters() {
             }
         }
         assert_whole_checkpoint(&latest);
+        // Every resume rewrites progress.csv (dropping rows past the checkpoint): never left truncated.
+        let csv = std::fs::read_to_string(run_dir.join("progress.csv")).expect("progress.csv");
+        assert!(csv.is_empty() || csv.starts_with("global_step"), "{csv}");
     }
     assert!(kills >= 10, "the run should be killed many times, not {kills}");
 
