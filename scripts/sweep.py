@@ -440,12 +440,12 @@ def report(directory, metric, png):
     for r in rows:
         final = f"{r['final_mean']:.2f} +- {r['final_std']:.2f}"
         print(f"{r['experiment']:<{width}}  {r['runs']:>4}  {final:>22}  {r['steps']:>10}  {clock(r['wall_seconds']):>9}  {r['steps_per_second']:>9.1f}")
-    plot(curves, metric, png or directory / "report.png")
+    plot(curves, metric, png or directory / "report.png", directory.resolve().name)
     print(f"sweep: table {table_path}, curves {png or directory / 'report.png'}")
     return 0
 
 
-def plot(curves, metric, path):
+def plot(curves, metric, path, title):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -462,6 +462,7 @@ def plot(curves, metric, path):
         std = values.std(axis=0, ddof=1) if len(runs) > 1 else np.zeros_like(mean)
         axes.plot(grid, mean, label=f"{name} ({len(runs)})")
         axes.fill_between(grid, mean - std, mean + std, alpha=0.2)
+    axes.set_title(f"{title}: mean +- 1 std over seeds")
     axes.set_xlabel("env steps")
     axes.set_ylabel(metric)
     axes.legend(fontsize="small")

@@ -347,3 +347,17 @@ impl Logger {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn default_run_names_of_one_second_differ() {
+        let names: std::collections::HashSet<String> =
+            (0..20).map(|_| super::default_run_name()).collect();
+        assert_eq!(names.len(), 20, "{names:?}");
+        let name = names.iter().next().unwrap();
+        let (seconds, suffix) = name.split_once('-').unwrap();
+        assert!(seconds.parse::<u64>().unwrap() > 1_700_000_000);
+        assert!(suffix.len() == 6 && suffix.chars().all(|c| c.is_ascii_hexdigit()), "{name}");
+    }
+}
