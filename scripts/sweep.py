@@ -211,15 +211,16 @@ def logged_steps(run_dir):
         return []
 
 
-def prepare_all(spec, build, check=lambda: None):
-    """The study's runs with their folders written; every run's flags are checked by its binary, and
-    `check` is called, before any folder is written."""
+def prepare_all(spec, build, check=lambda: None, write=True):
+    """The study's runs with their folders written (unless not `write`); every run's flags are checked by
+    its binary, and `check` is called, before any folder is written."""
     binary = binary_path(spec, build)
     runs = all_runs(spec, binary)
     configs = [run.show_config() for run in runs]
     check()
-    for run, config in zip(runs, configs):
-        run.prepare(config)
+    if write:
+        for run, config in zip(runs, configs):
+            run.prepare(config)
     return runs
 
 
@@ -321,6 +322,10 @@ def batch_script(spec, runs):
         directives.append("#SBATCH --signal=B:USR1@120")
     if "output" not in slurm:
         directives.append(f"#SBATCH --output={project_dir}/slurm-%A_%a.out")
+    signal = str(slurm.get("signal", "B:USR1@120"))
+    if not signal.startswith("B:USR1@"):
+        # Without B: Slurm signals job steps only, and the run is the batch shell's child, not a step.
+        raise SpecError(f"[slurm] signal = {signal!r}: write \"B:USR1@<seconds>\" (the batch shell passes USR1 to the run)")
     for key, value in slurm.items():
         if key in ("array", "requeue", "open-mode"):
             raise SpecError(f"[slurm] `{key}` is set by the sweep")
@@ -341,7 +346,8 @@ def sweep_slurm(spec, dry_run, build):
         if not dry_run and sbatch is None:
             raise SpecError("sbatch not found: run this on a Slurm login node (or `scripts/slurm-local start` here), or use --dry-run to see the script")
 
-    runs = prepare_all(spec, build, sbatch_present)
+    # A dry run checks every run's flags but writes nothing.
+    runs = prepare_all(spec, build, sbatch_present, write=not dry_run)
     todo = [r for r in runs if run_state(r.dir) != "finished"]
     if not todo:
         print(f"sweep: all {len(runs)} runs are finished; nothing to submit")

@@ -220,6 +220,14 @@ fn bad_specs_are_refused_before_anything_runs() {
             assert!(!dir.join("runs").join(name).exists(), "{name}: nothing written");
         }
     }
+    // A time-limit warning the batch shell would never see (no B:).
+    let spec = write_spec(&dir, "signal", 1500, "[slurm]\nsignal = \"USR1@60\"\n");
+    let output = sweep_output(
+        &["slurm", spec.to_str().unwrap(), "--dry-run", "--no-build"],
+        Duration::from_secs(60),
+    );
+    assert_eq!(output.status.code(), Some(2), "{}", text(&output));
+    assert!(text(&output).contains("B:USR1@<seconds>"), "{}", text(&output));
     // sbatch missing (a machine that is not a Slurm login node): said before anything is written.
     let spec = write_spec(&dir, "no-sbatch", 1500, "");
     let bin = dir.join("bin");
@@ -281,6 +289,7 @@ fn a_slurm_sweep_runs_every_task_and_reports() {
         Duration::from_secs(60),
     );
     let script = String::from_utf8_lossy(&dry.stdout).to_string();
+    assert!(!dir.join("runs/slurm").exists(), "a dry run writes nothing");
     for line in [
         "#SBATCH --array=0-3",
         "#SBATCH --requeue",
