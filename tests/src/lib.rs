@@ -92,7 +92,17 @@ pub fn run_envs(args: &[&str]) -> Output {
 /// The `progress.csv` of the run named `run` in `runs` (default project and experiment folders), as
 /// column name -> the column's cells, one per logged row.
 pub fn progress(runs: &std::path::Path) -> std::collections::BTreeMap<String, Vec<String>> {
-    let path = runs.join("placeholder/placeholder/run/progress.csv");
+    progress_of(&runs.join("placeholder/placeholder/run"))
+}
+
+/// The logged steps of the run in `run_dir`, in file order.
+pub fn logged_steps(run_dir: &std::path::Path) -> Vec<u64> {
+    progress_of(run_dir)["global_step"].iter().map(|s| s.parse().expect("a step")).collect()
+}
+
+/// The `progress.csv` of the run in `run_dir`, as column name -> the column's cells, one per logged row.
+pub fn progress_of(run_dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<String>> {
+    let path = run_dir.join("progress.csv");
     let mut reader =
         csv::Reader::from_path(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     let header: Vec<String> =

@@ -4,7 +4,7 @@
 //! every signal, tqc, redq, mpo and espo with one each; a second signal exits at once; a run killed before its
 //! first checkpoint starts again under `--resume`.
 
-use rlx_tests::{binary, wait_or_kill};
+use rlx_tests::{binary, logged_steps, wait_or_kill};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -51,12 +51,6 @@ fn start(package: &str, runs: &Path, total: u64, extra: &[&str]) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap()
-}
-
-/// The logged steps of progress.csv, in file order.
-fn logged_steps(run_dir: &Path) -> Vec<u64> {
-    let mut reader = csv::Reader::from_path(run_dir.join("progress.csv")).unwrap();
-    reader.records().map(|r| r.unwrap()[0].parse().unwrap()).collect()
 }
 
 /// Waits (at most a minute) until the run has logged a row at `step` or later.

@@ -2,8 +2,7 @@
 //! Slurm cluster (`scripts/slurm-local start`, Debian's slurm-wlm and munge), resumed after Ctrl-C and after
 //! `scontrol requeue`, and reported (the table's means checked against the runs' own progress.csv).
 
-use rlx_tests::{binary, wait_or_kill, workspace_root};
-use std::collections::BTreeMap;
+use rlx_tests::{binary, logged_steps, progress_of, wait_or_kill, workspace_root};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -62,24 +61,6 @@ fn text(output: &Output) -> String {
     )
 }
 
-/// progress.csv as column -> cells.
-fn progress(run_dir: &Path) -> BTreeMap<String, Vec<String>> {
-    let mut reader = csv::Reader::from_path(run_dir.join("progress.csv")).unwrap();
-    let header: Vec<String> = reader.headers().unwrap().iter().map(String::from).collect();
-    let mut columns: BTreeMap<String, Vec<String>> =
-        header.iter().map(|h| (h.clone(), Vec::new())).collect();
-    for record in reader.records() {
-        for (name, cell) in header.iter().zip(record.unwrap().iter()) {
-            columns.get_mut(name).unwrap().push(cell.to_string());
-        }
-    }
-    columns
-}
-
-fn steps(run_dir: &Path) -> Vec<u64> {
-    progress(run_dir)["global_step"].iter().map(|s| s.parse().unwrap()).collect()
-}
-
 fn run_dirs(project: &Path) -> Vec<PathBuf> {
     ["learning-rate=0.0003", "learning-rate=0.001"]
         .iter()
@@ -90,7 +71,7 @@ fn run_dirs(project: &Path) -> Vec<PathBuf> {
 /// Every run ran to `total` with each step logged once, in order.
 fn assert_finished(project: &Path, total: u64) {
     for run_dir in run_dirs(project) {
-        let steps = steps(&run_dir);
+        let steps = logged_steps(&run_dir);
         assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: {steps:?}", run_dir.display());
         assert_eq!(steps.last(), Some(&total), "{}", run_dir.display());
     }
@@ -110,7 +91,11 @@ fn assert_report(project: &Path) {
             .iter()
             .map(|seed| {
                 let run = project.join(&row[0]).join(format!("seed-{seed}"));
-                progress(&run)["rollout/episode_return_last_100"].last().unwrap().parse().unwrap()
+                progress_of(&run)["rollout/episode_return_last_100"]
+                    .last()
+                    .unwrap()
+                    .parse()
+                    .unwrap()
             })
             .collect();
         let mean = (finals[0] + finals[1]) / 2.0;
@@ -177,7 +162,7 @@ fn a_local_sweep_stopped_by_ctrl_c_resumes_when_run_again() {
     assert!(output.status.success(), "{}", text(&output));
     assert!(text(&output).contains("0 finished, 4 to run"), "{}", text(&output));
     for run_dir in run_dirs(&project) {
-        let steps = steps(&run_dir);
+        let steps = logged_steps(&run_dir);
         assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: {steps:?}", run_dir.display());
         assert_eq!(steps.last(), Some(&20_000));
     }
@@ -390,7 +375,7 @@ fn assert_resumed_after(signal: &str, run_dir: &Path) {
         .unwrap();
     let resumed = format!("resumed from {}/models/latest at step {stopped_at}", run_dir.display());
     assert!(log.contains(&resumed), "{log}");
-    let steps = steps(run_dir);
+    let steps = logged_steps(run_dir);
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "each step once: {steps:?}");
     assert_eq!(steps.last(), Some(&12_000));
     let done = log.lines().find(|l| l.contains("done: ")).unwrap();

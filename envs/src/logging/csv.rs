@@ -40,8 +40,7 @@ impl CsvLog {
     /// (a run folder that holds only its config.json so far) starts empty.
     pub fn resume(path: &Path, global_step: u64) -> Result<CsvLog> {
         if !path.exists() {
-            let log = CsvLog::create(path)?;
-            return Ok(log);
+            return CsvLog::create(path);
         }
         let context = || format!("reading {}", path.display());
         let mut reader = csv::ReaderBuilder::new()

@@ -144,16 +144,17 @@ impl Training {
 
     /// Whether the run has env steps left (and the env has not failed, and no signal asked it to stop).
     pub fn running(&self) -> bool {
-        self.counters.global_step < self.total_timesteps
-            && self.env_failure.is_none()
-            && stop::stop_requested().is_none()
+        self.unfinished() && stop::stop_requested().is_none()
+    }
+
+    /// Env steps left and the env has not failed.
+    fn unfinished(&self) -> bool {
+        self.counters.global_step < self.total_timesteps && self.env_failure.is_none()
     }
 
     /// The signal that stopped the run before its end, if one did.
     fn stopped_by(&self) -> Option<&'static str> {
-        let unfinished =
-            self.counters.global_step < self.total_timesteps && self.env_failure.is_none();
-        stop::stop_requested().filter(|_| unfinished)
+        stop::stop_requested().filter(|_| self.unfinished())
     }
 
     /// The learning rate `initial` decayed linearly to 0 over the run, at the current step.
