@@ -82,8 +82,8 @@ pub struct Hyperparameters {
     /// Probability that dropout zeroes a critic's hidden unit (in every critic pass, targets included).
     #[arg(long, default_value_t = 0.01, value_parser = envs::run::flags::dropout_rate, allow_negative_numbers = true)]
     pub dropout_rate: f64,
-    /// How the policy loss combines the critics: `mean` (the DroQ and REDQ papers) or `min` (RL-X's).
-    #[arg(long, value_enum, default_value_t = PolicyQ::Mean)]
+    /// How the policy loss combines the critics: `min` (RL-X's, the default) or `mean` (the DroQ and REDQ papers).
+    #[arg(long, value_enum, default_value_t = PolicyQ::Min)]
     pub policy_q: PolicyQ,
     /// Units of each of the two hidden layers of policy and critics.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]

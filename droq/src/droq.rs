@@ -115,7 +115,7 @@ impl Agent {
             let q = self.critics.forward(&obs, &actions, rng)?;
             let critic_loss = q.broadcast_sub(&target_q)?.sqr()?.mean_all()?;
             let grad_norm = self.critic_optimizer.minimize(&critic_loss)?;
-            critic_steps.add(&critic_loss, &q, grad_norm)?;
+            critic_steps.add(&critic_loss, grad_norm)?;
             polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)?;
         }
 
@@ -132,7 +132,8 @@ impl Agent {
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
         let entropy = self.temperature.update(&sample.log_prob)?;
-        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        let policy_q = f64::from(q_pi.mean_all()?.to_scalar::<f32>()?);
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_q, policy_grad_norm);
         Ok(sac_metrics(critic_steps.means(), policy, alpha, &entropy))
     }
 

@@ -1,6 +1,6 @@
 //! Running normalisation of observations and rewards, as SB3's `VecNormalize` does it (PPO's and ESPO's
-//! `--normalize-observations` and `--normalize-rewards`, MPO's `--enable-observation-normalization`). The
-//! statistics are part of a saved model.
+//! `--normalize-observations` and `--normalize-rewards`), and RL-X's unclipped variant (MPO's
+//! `--enable-observation-normalization`). The statistics are part of a saved model.
 
 use serde::{Deserialize, Serialize};
 
@@ -20,6 +20,11 @@ impl RunningMeanStd {
     pub fn new(dim: usize) -> RunningMeanStd {
         // A tiny prior count keeps the first update well defined (and equal to the batch's statistics).
         RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
+    }
+
+    /// No data yet: the first batch folded in sets the statistics to its own exactly.
+    pub fn empty(dim: usize) -> RunningMeanStd {
+        RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 0.0 }
     }
 
     /// Folds in a batch of rows (`values.len()` a multiple of the dimension).
@@ -63,6 +68,30 @@ impl ObservationNormalizer {
             let d = i % dim;
             let z = (f64::from(*value) - self.stats.mean[d]) / (self.stats.var[d] + EPSILON).sqrt();
             *value = z.clamp(-CLIP, CLIP) as f32;
+        }
+    }
+}
+
+/// RL-X's MPO normalisation: (obs - mean) / (std + 1e-8), unclipped, with statistics that the update folds
+/// in from each batch it samples from the replay buffer (its observations and next observations together,
+/// see `mpo`) rather than from every env observation; before the first batch, mean 0 and std 1.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct UnclippedNormalizer {
+    pub stats: RunningMeanStd,
+}
+
+impl UnclippedNormalizer {
+    pub fn new(dim: usize) -> UnclippedNormalizer {
+        UnclippedNormalizer { stats: RunningMeanStd::empty(dim) }
+    }
+
+    /// Normalises `obs` (rows of the statistics' dimension) in place with the current statistics.
+    pub fn normalize(&self, obs: &mut [f32]) {
+        let dim = self.stats.mean.len();
+        for (i, value) in obs.iter_mut().enumerate() {
+            let d = i % dim;
+            let std = self.stats.var[d].sqrt();
+            *value = ((f64::from(*value) - self.stats.mean[d]) / (std + EPSILON)) as f32;
         }
     }
 }
@@ -131,6 +160,22 @@ mod tests {
             assert!((stats.mean[d] - mean).abs() < 1e-4, "{} {mean}", stats.mean[d]);
             assert!((stats.var[d] - var).abs() < 1e-3, "{} {var}", stats.var[d]);
         }
+    }
+
+    /// RL-X's MPO variant: the first batch's own statistics, epsilon outside the square root, no clip.
+    #[test]
+    fn unclipped_normalisation_starts_from_the_first_batch_and_does_not_clip() {
+        let mut normalizer = UnclippedNormalizer::new(1);
+        let mut untouched = [5.0];
+        normalizer.normalize(&mut untouched);
+        assert_eq!(untouched, [5.0], "before any batch: mean 0, std 1");
+        normalizer.stats.update(&[1.0, 3.0]); // mean 2, std 1
+        assert_eq!((normalizer.stats.mean[0], normalizer.stats.var[0]), (2.0, 1.0));
+        let mut obs = [2.0, 3.0, 1000.0];
+        normalizer.normalize(&mut obs);
+        assert_eq!(obs[0], 0.0);
+        assert!((obs[1] - 1.0).abs() < 1e-6);
+        assert!((obs[2] - 998.0).abs() < 1e-3, "not clipped at 10: {}", obs[2]);
     }
 
     #[test]

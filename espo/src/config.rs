@@ -82,6 +82,10 @@ pub struct Hyperparameters {
     /// Units of each of the two hidden layers of policy and critic.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
     pub nr_hidden_units: u64,
+    /// Clip Gaussian actions to [-1, 1] and map them to the env's bounds (false: the samples go to the env
+    /// as they are). Discrete actions are unaffected.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub action_clipping_and_rescaling: bool,
     /// Feed the networks observations normalised by running mean and variance (clipped to +-10).
     #[arg(long, default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub normalize_observations: bool,

@@ -87,8 +87,9 @@ pub fn update(
         let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
         let ratio = log_ratio.exp()?;
         let policy_gradient_loss = surrogate_loss(&ratio, &advantages)?;
-        let entropy_loss = evaluation.entropy.mean_all()?.neg()?;
-        let policy_loss = (&policy_gradient_loss + (&entropy_loss * hp.entropy_coef)?)?;
+        // RL-X logs the entropy itself as `loss/entropy_loss`; the loss term is its negative.
+        let entropy = evaluation.entropy.mean_all()?;
+        let policy_loss = (&policy_gradient_loss - (&entropy * hp.entropy_coef)?)?;
         let policy_grad_norm = agent.policy_optimizer.minimize(&policy_loss)?;
 
         let critic_loss = critic_loss(&agent.critic.forward(&obs)?, &returns, hp.critic_coef)?;
@@ -101,8 +102,7 @@ pub fn update(
             ratios.iter().zip(&log_ratios).map(|(r, l)| f64::from(r - 1.0 - l)).sum::<f64>()
                 / ratios.len() as f64;
         let scalar = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
-        let losses =
-            [scalar(&policy_gradient_loss)?, scalar(&critic_loss)?, scalar(&entropy_loss)?];
+        let losses = [scalar(&policy_gradient_loss)?, scalar(&critic_loss)?, scalar(&entropy)?];
         last =
             [losses[0], losses[1], losses[2], approx_kl, delta, policy_grad_norm, critic_grad_norm];
         steps += 1;

@@ -10,7 +10,7 @@ mod replay_buffer;
 use anyhow::Result;
 use config::{Config, Hyperparameters};
 use envs::checkpoint::{self, Checkpointed, NoExtras};
-use envs::normalization::ObservationNormalizer;
+use envs::normalization::UnclippedNormalizer;
 use envs::replay_buffer::{Batch, ReplayBuffer};
 use envs::run::{self, ActionBounds, Mode, Training};
 use envs::EnvSpec;
@@ -31,7 +31,7 @@ const ALGORITHM: &str = "mpo";
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct ModelExtras {
     /// With `--enable-observation-normalization`: the statistics the networks' inputs were normalised with.
-    observation_normalizer: Option<ObservationNormalizer>,
+    observation_normalizer: Option<UnclippedNormalizer>,
 }
 
 fn main() {
@@ -93,11 +93,8 @@ fn train(config: &Config) -> Result<()> {
     let mut iteration = training.global_step() / nr_envs as u64;
     while training.running() {
         // Acting: uniform random actions until learning starts, then samples of the acting policy on
-        // observations normalised by the running statistics (which every step updates).
+        // observations normalised by the statistics of the batches the updates sampled so far.
         let (started, learning) = (Instant::now(), training.global_step() >= hp.learning_starts);
-        if let Some(normalizer) = &mut normalizer {
-            normalizer.stats.update(&observations);
-        }
         normalized_observations.copy_from_slice(&observations);
         normalize(&normalizer, &mut normalized_observations);
         match learning {
@@ -157,6 +154,12 @@ fn train(config: &Config) -> Result<()> {
             };
             agent.set_learning_rates(agent_rate, dual_rate);
             buffer.sample(hp.batch_size as usize, &mut rng, (&mut batch, &mut discounts));
+            // As RL-X: the batch's observations and next observations update the statistics, then both
+            // are normalised with them.
+            if let Some(normalizer) = &mut normalizer {
+                normalizer.stats.update(&batch.observations);
+                normalizer.stats.update(&batch.next_observations);
+            }
             normalize(&normalizer, &mut batch.observations);
             normalize(&normalizer, &mut batch.next_observations);
             let metrics = agent.update((&batch, &discounts), obs_dim, &mut rng)?;
@@ -178,7 +181,7 @@ fn train(config: &Config) -> Result<()> {
             save_latest(&training, &mut agent, (&rng, &buffer), extras())?;
         }
 
-        // Evaluating (the acting policy's mean) and logging.
+        // Evaluating (the online policy's mean, as RL-X) and logging.
         let policy = |obs: &[f32], action: &mut [f32]| {
             let mut obs = obs.to_vec();
             normalize(&normalizer, &mut obs);
@@ -218,7 +221,7 @@ fn to_env(actions: &[f32], bounds: &ActionBounds, hp: &Hyperparameters, out: &mu
 }
 
 /// Normalises `obs` in place when there is a normaliser.
-fn normalize(normalizer: &Option<ObservationNormalizer>, obs: &mut [f32]) {
+fn normalize(normalizer: &Option<UnclippedNormalizer>, obs: &mut [f32]) {
     if let Some(normalizer) = normalizer {
         normalizer.normalize(obs);
     }
@@ -230,11 +233,11 @@ fn make_agent(
     config: &Config,
     spec: &EnvSpec,
     rng: &mut ChaCha8Rng,
-) -> Result<(Agent, Option<ObservationNormalizer>)> {
+) -> Result<(Agent, Option<UnclippedNormalizer>)> {
     let obs_dim = spec.observation_space.flat_dim();
     let agent = Agent::new(&config.hp, obs_dim, spec.action_space.flat_dim(), rng)?;
     let mut normalizer =
-        config.hp.enable_observation_normalization.then(|| ObservationNormalizer::new(obs_dim));
+        config.hp.enable_observation_normalization.then(|| UnclippedNormalizer::new(obs_dim));
     if let Some(dir) = &config.runner.load_model {
         let info: checkpoint::ModelInfo<Hyperparameters, ModelExtras> =
             checkpoint::load_model(dir, ALGORITHM, spec, &agent)?;

@@ -198,10 +198,10 @@ impl Agent {
         Ok((mean + (std * noise)?)?.flatten_all()?.to_vec1()?)
     }
 
-    /// Evaluation: the acting policy's mean.
+    /// Evaluation and test mode: the online policy's mean, as RL-X (exploration uses the acting copy).
     pub fn act_deterministic(&self, obs: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
         let obs = batch(obs, obs_dim)?;
-        Ok(self.acting_policy.forward(&obs)?.0.flatten_all()?.to_vec1()?)
+        Ok(self.policy.forward(&obs)?.0.flatten_all()?.to_vec1()?)
     }
 
     pub fn set_learning_rates(&mut self, agent: f64, dual: f64) {
@@ -327,8 +327,10 @@ impl Agent {
             .to_scalar::<f32>()?;
         let critic_grad_norm = self.critic_optimizer.minimize(&critic_loss)?;
 
-        // E-step on s and s': weights of target-policy samples by exp(Q / eta), plus Acme's out-of-bound
-        // penalty, whose own temperature weights samples by how far they leave [-1, 1].
+        // E-step on s and s': weights of target-policy samples by exp(Q / eta); with action clipping,
+        // plus Acme's out-of-bound penalty, whose own temperature weights samples by how far they leave
+        // [-1, 1] (as RL-X: without clipping there is nothing out of bounds to penalise). `loss/loss_eta`
+        // is both temperatures' loss, as RL-X logs it.
         let states = Tensor::cat(&[&obs, &next_obs], 0)?;
         let (mean, std) = self.policy.forward(&states)?;
         let (target_mean, target_std) = self.target_policy.forward(&states)?;
@@ -340,14 +342,19 @@ impl Agent {
             Ok(softplus(log.as_tensor())?.affine(1.0, float_epsilon)?)
         };
         let eta = positive(&self.duals.log_eta)?;
-        let (mut weights, loss_eta) =
+        let (mut weights, mut loss_eta) =
             weights_and_temperature_loss(&q, &eta, self.hp.epsilon_non_parametric)?;
-        let out_of_bound = (&sampled - sampled.clamp(-1.0, 1.0)?)?;
-        let cost = out_of_bound.sqr()?.sum(D::Minus1)?.sqrt()?.neg()?;
-        let penalty_temperature = positive(&self.duals.log_penalty_temperature)?;
-        let (penalty_weights, loss_penalty) =
-            weights_and_temperature_loss(&cost, &penalty_temperature, self.hp.epsilon_penalty)?;
-        weights = (weights + penalty_weights)?;
+        let mut penalty_temperature = 0.0;
+        if self.hp.action_clipping {
+            let out_of_bound = (&sampled - sampled.clamp(-1.0, 1.0)?)?;
+            let cost = out_of_bound.sqr()?.sum(D::Minus1)?.sqrt()?.neg()?;
+            let temperature = positive(&self.duals.log_penalty_temperature)?;
+            let (penalty_weights, loss_penalty) =
+                weights_and_temperature_loss(&cost, &temperature, self.hp.epsilon_penalty)?;
+            weights = (weights + penalty_weights)?;
+            loss_eta = (loss_eta + loss_penalty)?;
+            penalty_temperature = f64::from(temperature.mean_all()?.to_scalar::<f32>()?);
+        }
 
         // M-step: the weighted log-likelihood of the samples, decoupled: the mean learns with the target's
         // std and the std with the target's mean, each under its own KL bound to the target policy.
@@ -371,7 +378,13 @@ impl Agent {
             + (&alpha_std * kl_std.detach().affine(-1.0, self.hp.epsilon_parametric_sigma)?)?
                 .sum_all()?)?;
         let actor_loss = ((loss_policy_mean + loss_policy_std)? + loss_kl)?;
-        let dual_loss = ((&loss_eta + loss_penalty)? + &loss_alpha)?;
+        let mut dual_loss = (&loss_eta + &loss_alpha)?;
+        if !self.hp.action_clipping {
+            // The penalty's temperature is unused: a zero gradient for it (what optax gives RL-X), which
+            // leaves it and its Adam moments where they are.
+            let unused = (self.duals.log_penalty_temperature.as_tensor() * 0.0)?.sum_all()?;
+            dual_loss = (dual_loss + unused)?;
+        }
         let policy_grad_norm = self.policy_optimizer.minimize(&actor_loss)?;
         let dual_grad_norm = self.dual_optimizer.minimize(&dual_loss)?;
         self.clamp_duals()?;
@@ -387,7 +400,7 @@ impl Agent {
             loss_alpha: scalar(&loss_alpha)?,
             current_q_mean: f64::from(current_q_mean),
             eta: mean_of(&eta)?,
-            penalty_temperature: mean_of(&penalty_temperature)?,
+            penalty_temperature,
             alpha_mean: mean_of(&alpha_mean)?,
             alpha_std: mean_of(&alpha_std)?,
             mean_kl_mean: mean_of(&kl_mean)?,
@@ -400,11 +413,11 @@ impl Agent {
         })
     }
 
-    /// Keeps the dual variables' pre-softplus values above their floors (Acme's clamps).
+    /// Keeps the dual variables' pre-softplus values above their floors (Acme's clamps; as in RL-X, the
+    /// penalty's temperature has none).
     fn clamp_duals(&self) -> Result<()> {
         let floors = [
             (&self.duals.log_eta, self.hp.min_log_temperature),
-            (&self.duals.log_penalty_temperature, self.hp.min_log_temperature),
             (&self.duals.log_alpha_mean, self.hp.min_log_alpha),
             (&self.duals.log_alpha_stddev, self.hp.min_log_alpha),
         ];

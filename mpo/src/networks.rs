@@ -30,14 +30,19 @@ pub struct Torso {
     pub hidden: Vec<Linear>,
 }
 
+/// RL-X's torso init: weights ~ U(+-0.333 sqrt(3 / fan_in)) (variance scaling 0.333^2, uniform), zero
+/// biases.
+const TORSO_INIT_SCALE: f64 = 0.333 * 0.333;
+
 impl Torso {
     fn new(inputs: usize, units: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<Torso> {
+        let dense = |inputs: usize, rng: &mut ChaCha8Rng| {
+            Linear::variance_scaling_uniform(inputs, units, TORSO_INIT_SCALE, rng)
+        };
         Ok(Torso {
-            input: Linear::pytorch_default(inputs, units, rng)?,
+            input: dense(inputs, rng)?,
             norm: LayerNorm::new(units, device)?,
-            hidden: (0..2)
-                .map(|_| Ok(Linear::pytorch_default(units, units, rng)?))
-                .collect::<Result<_>>()?,
+            hidden: (0..2).map(|_| Ok(dense(units, rng)?)).collect::<Result<_>>()?,
         })
     }
 
@@ -92,8 +97,11 @@ impl Policy {
         device: &Device,
     ) -> Result<Policy> {
         let torso = Torso::new(obs_dim, hidden, rng, device)?;
-        // Acme's heads start near zero (variance scaling 1e-4): mean ~0 and std ~init_scale everywhere.
-        let small = |rng: &mut ChaCha8Rng| Linear::variance_scaling(hidden, action_dim, 1e-4, rng);
+        // RL-X's (Acme's) heads start near zero (variance scaling 1e-4, truncated normal): mean ~0 and std
+        // ~init_scale everywhere.
+        let small = |rng: &mut ChaCha8Rng| {
+            Linear::variance_scaling_truncated_normal(hidden, action_dim, 1e-4, rng)
+        };
         Ok(Policy { torso, mean: small(rng)?, scale: small(rng)?, init_scale, min_scale })
     }
 
@@ -155,7 +163,8 @@ impl Critic {
     ) -> Result<Critic> {
         Ok(Critic {
             torso: Torso::new(obs_dim + action_dim, hidden, rng, device)?,
-            head: Linear::pytorch_default(hidden, nr_atoms, rng)?,
+            // Variance scaling 1e-5: near-zero logits, a near-uniform initial return distribution.
+            head: Linear::variance_scaling_truncated_normal(hidden, nr_atoms, 1e-5, rng)?,
         })
     }
 

@@ -39,7 +39,8 @@ fn run() -> Result<()> {
 fn train(config: &Config) -> Result<()> {
     let (hp, seed) = (&config.hp, config.runner.seed);
     let normalize = (hp.normalize_observations, hp.normalize_rewards, hp.gamma);
-    let mut env = OnPolicyEnv::new(&config.env, seed, ALGORITHM, normalize)?;
+    let mut env = OnPolicyEnv::new(&config.env, seed, ALGORITHM, normalize)?
+        .with_action_clipping_and_rescaling(hp.action_clipping_and_rescaling);
     let rollout_size = hp.nr_steps as usize * env.vec_env.nr_envs();
     if hp.minibatch_size as usize > rollout_size
         || !rollout_size.is_multiple_of(hp.minibatch_size as usize)
@@ -161,7 +162,8 @@ fn kind(discrete: bool) -> &'static str {
 fn test(config: &Config) -> Result<()> {
     let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
-    let action_space = run::ActionSpace::of(&spec, ALGORITHM)?;
+    let action_space = run::ActionSpace::of(&spec, ALGORITHM)?
+        .with_clipping_and_rescaling(config.hp.action_clipping_and_rescaling);
     let (agent, model) =
         make_agent(config, &spec, &mut ChaCha8Rng::seed_from_u64(config.runner.seed))?;
     let normalizer = model.observation_normalizer.as_ref();

@@ -80,8 +80,9 @@ pub fn update(
             let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
             let ratio = log_ratio.exp()?;
             let policy_gradient_loss = clipped_surrogate_loss(&ratio, &advantages, clip)?;
-            let entropy_loss = evaluation.entropy.mean_all()?.neg()?;
-            let policy_loss = (&policy_gradient_loss + (&entropy_loss * hp.entropy_coef)?)?;
+            // RL-X logs the entropy itself as `loss/entropy_loss`; the loss term is its negative.
+            let entropy = evaluation.entropy.mean_all()?;
+            let policy_loss = (&policy_gradient_loss - (&entropy * hp.entropy_coef)?)?;
             let policy_grad_norm = agent.policy_optimizer.minimize(&policy_loss)?;
 
             let critic_loss = critic_loss(&agent.critic.forward(&obs)?, &returns, hp.critic_coef)?;
@@ -93,7 +94,7 @@ pub fn update(
             let step = [
                 scalar(&policy_gradient_loss)?,
                 scalar(&critic_loss)?,
-                scalar(&entropy_loss)?,
+                scalar(&entropy)?,
                 approx_kl,
                 clip_fraction,
                 policy_grad_norm,

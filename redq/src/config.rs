@@ -79,8 +79,8 @@ pub struct Hyperparameters {
     /// Critic updates per vector step, each on a fresh batch (the update-to-data ratio).
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     pub q_update_steps: u64,
-    /// How the policy loss combines the critics: `mean` (the REDQ paper) or `min` (RL-X's implementation).
-    #[arg(long, value_enum, default_value_t = PolicyQ::Mean)]
+    /// How the policy loss combines the critics: `min` (RL-X's implementation, the default) or `mean` (the REDQ paper).
+    #[arg(long, value_enum, default_value_t = PolicyQ::Min)]
     pub policy_q: PolicyQ,
     /// Units of each of the two hidden layers of policy and critics.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]

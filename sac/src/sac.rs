@@ -150,17 +150,16 @@ impl Agent {
 
         // The two critics share no weights, so for wide ones the second's gradient is computed on the
         // second core meanwhile.
-        let half = |critic: &Critic| -> Result<(Tensor, Tensor, GradStore)> {
-            let q = critic.q(&obs, &actions, false)?;
-            let loss = critic_loss(&q, &target_q)?;
+        let half = |critic: &Critic| -> Result<(Tensor, GradStore)> {
+            let loss = critic_loss(&critic.q(&obs, &actions, false)?, &target_q)?;
             let grads = loss.backward()?;
-            Ok((q, loss, grads))
+            Ok((loss, grads))
         };
         let (first, second) = match self.hidden_units >= PARALLEL_MIN_UNITS {
             true => on_two_threads(|| half(&self.critics[0]), || half(&self.critics[1])),
             false => (half(&self.critics[0]), half(&self.critics[1])),
         };
-        let ((q1, loss1, grads1), (_, loss2, grads2)) = (first?, second?);
+        let ((loss1, grads1), (loss2, grads2)) = (first?, second?);
         let q_loss = (loss1 + loss2)?;
         let critic_grad_norm = self.critic_optimizer.step(&[grads1, grads2])?;
 
@@ -178,12 +177,9 @@ impl Agent {
         for (target, critic) in self.target_critics.iter().zip(&self.critics) {
             polyak_update(&target.vars(), &critic.vars(), self.tau)?;
         }
-        let critic = (
-            q_loss.to_scalar::<f32>()? as f64,
-            q1.mean_all()?.to_scalar::<f32>()? as f64,
-            critic_grad_norm,
-        );
-        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        let critic = (q_loss.to_scalar::<f32>()? as f64, critic_grad_norm);
+        let policy_q = f64::from(q_pi.mean_all()?.to_scalar::<f32>()?);
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_q, policy_grad_norm);
         Ok(sac_metrics(critic, policy, alpha, &entropy))
     }
 }

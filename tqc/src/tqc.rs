@@ -172,12 +172,9 @@ impl Agent {
 
         let entropy = self.temperature.update(&sample.log_prob)?;
         polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)?;
-        let critic = (
-            f64::from(critic_loss.to_scalar::<f32>()?),
-            all_atoms.mean_all()?.to_scalar::<f32>()? as f64,
-            critic_grad_norm,
-        );
-        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_grad_norm);
+        let critic = (f64::from(critic_loss.to_scalar::<f32>()?), critic_grad_norm);
+        let policy_q = f64::from(q_pi.mean_all()?.to_scalar::<f32>()?);
+        let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_q, policy_grad_norm);
         Ok(sac_metrics(critic, policy, alpha, &entropy))
     }
 }

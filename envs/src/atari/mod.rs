@@ -2,7 +2,8 @@
 //! feature), with the standard preprocessing of Gymnasium's Atari wrappers, EnvPool and CleanRL:
 //! - `ALE/<Game>-v5` semantics underneath: sticky actions (the previous action repeats with probability
 //!   0.25, ALE's own seeded generator), the minimal action set, 108 000 frames at most per game;
-//! - noop reset: 1-30 NOOP frames after each game's reset; fire reset for games whose action 1 is FIRE;
+//! - noop reset: 1-30 NOOP frames after each game's reset; fire reset for games whose action 1 is FIRE
+//!   (steps with actions 1 and 2 of the minimal set, as Gymnasium's and SB3's `FireResetEnv`);
 //! - frame skip 4: each step repeats the action for 4 frames and sums their reward; the observed frame is the
 //!   pixel-wise max of the last two (Atari sprites flicker);
 //! - 84x84 grayscale (ALE's luminance, then an area-average resize) and a stack of the last 4 frames;
@@ -22,6 +23,7 @@ use crate::spaces::Space;
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
 use std::path::PathBuf;
 
 pub const FRAME_SKIP: usize = 4;
@@ -182,7 +184,9 @@ pub struct AtariEnv {
     game_needs_reset: bool,
     game_score: f64,
     game_steps: usize,
-    finished: Option<(f64, usize)>,
+    /// Games that ended and are not reported yet (score, steps): the one a step ended, or one that ended
+    /// during a reset's NOOP/FIRE steps after a lost life (reported with the next step).
+    finished: VecDeque<(f64, usize)>,
 }
 
 impl AtariEnv {
@@ -214,7 +218,7 @@ impl AtariEnv {
             game_needs_reset: true,
             game_score: 0.0,
             game_steps: 0,
-            finished: None,
+            finished: VecDeque::new(),
         })
     }
 
@@ -259,6 +263,15 @@ impl AtariEnv {
         self.resizer.resize(&self.pooled, &mut self.stack[newest..]);
     }
 
+    /// Queues the current game for [`Env::finished_episode`]; a caller that never asks keeps only the
+    /// last two.
+    fn report_game(&mut self) {
+        if self.finished.len() == 2 {
+            self.finished.pop_front();
+        }
+        self.finished.push_back((self.game_score, self.game_steps));
+    }
+
     fn game_ended(&self) -> bool {
         self.emulator.game_over() || self.emulator.truncated()
     }
@@ -293,6 +306,7 @@ impl Env for AtariEnv {
     fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> Result<()> {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
+            self.finished.clear();
             // ale-py reloads the ROM to reseed ALE; so do we.
             let ale_seed = self.rng.random::<i32>() & i32::MAX;
             self.emulator =
@@ -306,14 +320,17 @@ impl Env for AtariEnv {
             // After a lost life: one NOOP step continues the same game.
             self.skip_step(NOOP);
         }
+        // FIRE, then the minimal set's action 2 (RIGHT in Breakout), as `FireResetEnv` steps them.
         if self.fire_reset && !self.game_ended() {
             self.skip_step(FIRE);
             if !self.game_ended() {
-                self.skip_step(2);
+                self.skip_step(self.emulator.minimal_actions()[2]);
             }
         }
         if self.game_ended() {
-            // The reset steps themselves ended the game (rare): start over.
+            // The reset steps themselves ended the game (rare: its last life was lost in them). The game
+            // still counts, then a new one starts.
+            self.report_game();
             self.game_needs_reset = true;
             return self.reset(None, observation);
         }
@@ -339,9 +356,8 @@ impl Env for AtariEnv {
         let life_lost = lives < self.lives && lives > 0;
         self.lives = lives;
         info[0] = f64::from(lives);
-        self.finished = None;
         if game_over || truncated {
-            self.finished = Some((self.game_score, self.game_steps));
+            self.report_game();
             self.game_needs_reset = true;
         }
         // The sign of the reward (f64::signum would make 0 into 1).
@@ -356,7 +372,7 @@ impl Env for AtariEnv {
     }
 
     fn finished_episode(&mut self) -> Option<(f64, usize)> {
-        self.finished.take()
+        self.finished.pop_front()
     }
 
     fn reports_own_episodes(&self) -> bool {
@@ -382,6 +398,39 @@ mod tests {
         }
         // 210 -> 84 is 2.5 rows per output row: the first takes rows 0, 1 and half of 2.
         assert_eq!(area_weights(210, 84)[0], vec![(0, 0.4), (1, 0.4), (2, 0.2)]);
+    }
+
+    /// Breakout's reset: noops, then FIRE and RIGHT (action 2 of its minimal set [NOOP, FIRE, RIGHT,
+    /// LEFT]) for 4 frames each, as `FireResetEnv`; replayed on a second emulator with the same seed. ALE's
+    /// action 2 (UP, a no-op in Breakout) leaves the paddle elsewhere, so the check tells the two apart.
+    #[test]
+    fn fire_reset_steps_fire_then_the_minimal_sets_action_2() {
+        let rom = roms_dir().join("breakout.bin");
+        let mut env = AtariEnv::new("ALE/Breakout-v5", rom.clone()).unwrap();
+        assert!(env.fire_reset);
+        let right = env.emulator.minimal_actions()[2];
+        assert_ne!(right, 2, "Breakout's minimal action 2 is RIGHT, not ALE's UP");
+        let seed = 3;
+        let mut observation = vec![0.0; FRAME_STACK * SIZE * SIZE];
+        env.reset(Some(seed), &mut observation).unwrap();
+
+        let replay = |second_action: i32| -> Vec<u8> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let ale_seed = rng.random::<i32>() & i32::MAX;
+            let noops = rng.random_range(1..=NOOP_MAX);
+            let mut emulator =
+                Emulator::new(&rom, ale_seed, STICKY_ACTION_PROBABILITY, MAX_FRAMES_PER_GAME)
+                    .unwrap();
+            emulator.reset();
+            (0..noops).for_each(|_| _ = emulator.act(NOOP));
+            (0..FRAME_SKIP).for_each(|_| _ = emulator.act(FIRE));
+            (0..FRAME_SKIP).for_each(|_| _ = emulator.act(second_action));
+            let mut screen = vec![0; env.last_frame.len()];
+            emulator.grayscale(&mut screen);
+            screen
+        };
+        assert!(env.last_frame == replay(right), "the reset's last screen is FIRE then RIGHT's");
+        assert!(env.last_frame != replay(2), "and not FIRE then UP's");
     }
 
     #[test]

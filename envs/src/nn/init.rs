@@ -22,6 +22,28 @@ pub fn variance_scaling_uniform(
     (0..n).map(|_| rng.random_range(-limit..limit)).collect()
 }
 
+/// `n` values of Flax's `variance_scaling(scale, "fan_in", "truncated_normal")`: a standard normal
+/// truncated to [-2, 2], times sqrt(scale / fan_in) / 0.8796 (the truncated normal's standard deviation),
+/// so the values have variance scale / fan_in. Truncation by redrawing.
+pub fn variance_scaling_truncated_normal(
+    fan_in: usize,
+    n: usize,
+    scale: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<f32> {
+    // The standard deviation of a standard normal truncated to [-2, 2].
+    const TRUNCATED_STD: f64 = 0.879_625_661_034_239_8;
+    let std = (scale / fan_in as f64).sqrt() / TRUNCATED_STD;
+    (0..n)
+        .map(|_| loop {
+            let z: f64 = StandardNormal.sample(rng);
+            if z.abs() <= 2.0 {
+                break (z * std) as f32;
+            }
+        })
+        .collect()
+}
+
 /// A (rows x cols) row-major matrix with orthonormal columns (rows >= cols) or rows (rows < cols), times
 /// `gain`: the Q of a QR decomposition of a standard normal matrix, with R's diagonal made positive (the
 /// distribution `torch.nn.init.orthogonal_` and `jax.nn.initializers.orthogonal` draw from). Computed by
@@ -95,5 +117,19 @@ mod tests {
         let variance =
             values.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / values.len() as f64;
         assert!((variance - scale / fan_in as f64).abs() < 0.002, "{variance}");
+    }
+
+    /// The truncated normal: within 2 standard deviations of the untruncated one, variance scale / fan_in.
+    #[test]
+    fn truncated_normal_variance_scaling_has_the_asked_variance() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (fan_in, scale) = (64, 1e-4);
+        let values = variance_scaling_truncated_normal(fan_in, 50_000, scale, &mut rng);
+        let bound = 2.0 * (scale / fan_in as f64).sqrt() / 0.879_625_661_034_239_8;
+        assert!(values.iter().all(|&v| f64::from(v).abs() <= bound * (1.0 + 1e-6)));
+        let variance =
+            values.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / values.len() as f64;
+        let expected = scale / fan_in as f64;
+        assert!((variance / expected - 1.0).abs() < 0.03, "{variance} vs {expected}");
     }
 }

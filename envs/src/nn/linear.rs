@@ -167,9 +167,9 @@ impl Linear {
         Linear::from_values(weight, vec![0.0; outputs], inputs, outputs)
     }
 
-    /// Weights ~ U(-limit, limit) with limit = sqrt(3 scale / fan_in) (Haiku's `VarianceScaling(scale)` with
-    /// a uniform distribution), zero biases.
-    pub fn variance_scaling(
+    /// Weights ~ U(-limit, limit) with limit = sqrt(3 scale / fan_in) (Flax's and Haiku's variance scaling
+    /// with a uniform distribution), zero biases.
+    pub fn variance_scaling_uniform(
         inputs: usize,
         outputs: usize,
         scale: f64,
@@ -177,6 +177,19 @@ impl Linear {
     ) -> candle_core::Result<Linear> {
         check_layer_fits(inputs, outputs)?;
         let weight = init::variance_scaling_uniform(inputs, inputs * outputs, scale, rng);
+        Linear::from_values(weight, vec![0.0; outputs], inputs, outputs)
+    }
+
+    /// Weights of Flax's `variance_scaling(scale, "fan_in", "truncated_normal")` (variance scale / fan_in,
+    /// see [`init::variance_scaling_truncated_normal`]), zero biases.
+    pub fn variance_scaling_truncated_normal(
+        inputs: usize,
+        outputs: usize,
+        scale: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<Linear> {
+        check_layer_fits(inputs, outputs)?;
+        let weight = init::variance_scaling_truncated_normal(inputs, inputs * outputs, scale, rng);
         Linear::from_values(weight, vec![0.0; outputs], inputs, outputs)
     }
 

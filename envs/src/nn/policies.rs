@@ -239,12 +239,14 @@ impl Temperature {
     }
 }
 
-/// What one update of a SAC-family algorithm logs, under RL-X's names: the critic's loss, mean Q value and
-/// gradient norm (means over the round's critic steps where there are several), the policy's loss and
-/// gradient norm, alpha before the step, and the temperature step.
+/// What one update of a SAC-family algorithm logs, under RL-X's names: the critic's loss and gradient norm
+/// (means over the round's critic steps where there are several), the policy's loss, the Q value its loss
+/// maximises (RL-X's `q_value/q_value`: the mean over the batch of the critics' minimum or mean, as the
+/// algorithm's policy loss takes it, at fresh policy actions) and gradient norm, alpha before the step, and
+/// the temperature step.
 pub fn sac_metrics(
-    (q_loss, q_value, critic_grad_norm): (f64, f64, f64),
-    (policy_loss, policy_grad_norm): (f64, f64),
+    (q_loss, critic_grad_norm): (f64, f64),
+    (policy_loss, policy_q, policy_grad_norm): (f64, f64, f64),
     alpha: f64,
     entropy: &TemperatureStep,
 ) -> [(&'static str, f64); 9] {
@@ -254,7 +256,7 @@ pub fn sac_metrics(
         ("loss/entropy_loss", entropy.loss),
         ("entropy/entropy", entropy.entropy),
         ("entropy/alpha", alpha),
-        ("q_value/q_value", q_value),
+        ("q_value/q_value", policy_q),
         ("gradients/policy_grad_norm", policy_grad_norm),
         ("gradients/critic_grad_norm", critic_grad_norm),
         ("gradients/entropy_grad_norm", entropy.grad_norm),
@@ -266,25 +268,23 @@ pub fn sac_metrics(
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CriticSteps {
     q_loss: f64,
-    q_value: f64,
     grad_norm: f64,
     steps: u64,
 }
 
 impl CriticSteps {
-    /// Adds one critic step's loss, mean Q value and gradient norm.
-    pub fn add(&mut self, q_loss: &Tensor, q: &Tensor, grad_norm: f64) -> candle_core::Result<()> {
+    /// Adds one critic step's loss and gradient norm.
+    pub fn add(&mut self, q_loss: &Tensor, grad_norm: f64) -> candle_core::Result<()> {
         self.q_loss += f64::from(q_loss.to_scalar::<f32>()?);
-        self.q_value += f64::from(q.mean_all()?.to_scalar::<f32>()?);
         self.grad_norm += grad_norm;
         self.steps += 1;
         Ok(())
     }
 
-    /// The means (loss, Q value, gradient norm).
-    pub fn means(&self) -> (f64, f64, f64) {
+    /// The means (loss, gradient norm).
+    pub fn means(&self) -> (f64, f64) {
         let steps = self.steps.max(1) as f64;
-        (self.q_loss / steps, self.q_value / steps, self.grad_norm / steps)
+        (self.q_loss / steps, self.grad_norm / steps)
     }
 }
 

@@ -354,6 +354,9 @@ pub enum ActionSpace {
     /// Gaussian samples are clipped to [-1, 1] and rescaled to [low, high] (RL-X's action clipping and
     /// rescaling); the rollout keeps the unclipped sample.
     Continuous(ActionBounds),
+    /// Gaussian samples go to the env as they are (`--action-clipping-and-rescaling false`); `dim` values
+    /// per action.
+    Unscaled { dim: usize },
     /// The action is an index in 0..n.
     Discrete { n: usize },
 }
@@ -366,6 +369,17 @@ impl ActionSpace {
         }
     }
 
+    /// RL-X's `action_clipping_and_rescaling`: with `on` false, continuous actions reach the env unclipped
+    /// and unscaled (the env's own handling of out-of-bound actions applies); discrete ones are unchanged.
+    pub fn with_clipping_and_rescaling(self, on: bool) -> ActionSpace {
+        match self {
+            ActionSpace::Continuous(bounds) if !on => {
+                ActionSpace::Unscaled { dim: bounds.low.len() }
+            }
+            space => space,
+        }
+    }
+
     pub fn is_discrete(&self) -> bool {
         matches!(self, ActionSpace::Discrete { .. })
     }
@@ -374,6 +388,7 @@ impl ActionSpace {
     pub fn policy_outputs(&self) -> usize {
         match self {
             ActionSpace::Continuous(bounds) => bounds.low.len(),
+            ActionSpace::Unscaled { dim } => *dim,
             ActionSpace::Discrete { n } => *n,
         }
     }
@@ -382,6 +397,7 @@ impl ActionSpace {
     pub fn width(&self) -> usize {
         match self {
             ActionSpace::Continuous(bounds) => bounds.low.len(),
+            ActionSpace::Unscaled { dim } => *dim,
             ActionSpace::Discrete { .. } => 1,
         }
     }
@@ -390,7 +406,9 @@ impl ActionSpace {
     pub fn to_env(&self, actions: &[f32], out: &mut [f32]) {
         match self {
             ActionSpace::Continuous(bounds) => bounds.rescale(actions, out),
-            ActionSpace::Discrete { .. } => out.copy_from_slice(actions),
+            ActionSpace::Unscaled { .. } | ActionSpace::Discrete { .. } => {
+                out.copy_from_slice(actions)
+            }
         }
     }
 
@@ -488,23 +506,35 @@ pub fn evaluate(
     env: &mut dyn Env,
     episodes: u64,
     seed: u64,
-    mut policy: impl FnMut(&[f32], &mut [f32]) -> Result<()>,
+    policy: impl FnMut(&[f32], &mut [f32]) -> Result<()>,
 ) -> Result<Vec<f64>> {
+    Ok(evaluate_episodes(env, episodes, seed, policy)?.into_iter().map(|(r, _)| r).collect())
+}
+
+/// [`evaluate`] with each episode's length (env steps; for envs that report their own episodes, the
+/// game's) beside its return.
+pub fn evaluate_episodes(
+    env: &mut dyn Env,
+    episodes: u64,
+    seed: u64,
+    mut policy: impl FnMut(&[f32], &mut [f32]) -> Result<()>,
+) -> Result<Vec<(f64, usize)>> {
     let spec = env.spec().clone();
     let mut observation = vec![0.0; spec.observation_space.flat_dim()];
     let mut info = vec![0.0; spec.info_names.len()];
     let mut env_action = vec![0.0; spec.action_space.flat_dim()];
-    let mut returns = Vec::new();
+    let mut finished = Vec::new();
     for episode in 0..episodes {
         env.reset(Some(seed + episode), &mut observation)?;
-        let mut episode_return = 0.0;
+        let (mut episode_return, mut length) = (0.0, 0);
         loop {
             policy(&observation, &mut env_action)?;
             let step = env.step(&env_action, &mut observation, &mut info)?;
             episode_return += step.reward;
+            length += 1;
             if env.reports_own_episodes() {
-                if let Some((game_return, _)) = env.finished_episode() {
-                    episode_return = game_return;
+                if let Some(game) = env.finished_episode() {
+                    (episode_return, length) = game;
                     break;
                 }
                 if step.done() {
@@ -514,9 +544,9 @@ pub fn evaluate(
                 break;
             }
         }
-        returns.push(episode_return);
+        finished.push((episode_return, length));
     }
-    Ok(returns)
+    Ok(finished)
 }
 
 pub fn mean(values: &[f64]) -> f64 {
@@ -549,6 +579,19 @@ mod tests {
         assert!(!resumed.due(2999) && resumed.due(3000));
         let mut never = Every::or_never(-1, 0);
         assert!(!never.due(u64::MAX - 1));
+    }
+
+    /// With clipping and rescaling off, Gaussian samples reach the env as they are.
+    #[test]
+    fn unscaled_actions_reach_the_env_unchanged() {
+        let bounds = ActionBounds { low: vec![-2.0, 0.0], high: vec![2.0, 10.0] };
+        let space = ActionSpace::Continuous(bounds).with_clipping_and_rescaling(false);
+        assert_eq!((space.width(), space.policy_outputs(), space.is_discrete()), (2, 2, false));
+        let mut out = [0.0; 2];
+        space.to_env(&[3.5, -1.5], &mut out);
+        assert_eq!(out, [3.5, -1.5]);
+        let kept = ActionSpace::Discrete { n: 3 }.with_clipping_and_rescaling(false);
+        assert!(matches!(kept, ActionSpace::Discrete { n: 3 }));
     }
 
     #[test]

@@ -48,6 +48,12 @@ pub struct OnPolicyEnv {
 }
 
 impl OnPolicyEnv {
+    /// RL-X's `action_clipping_and_rescaling` (see [`ActionSpace::with_clipping_and_rescaling`]).
+    pub fn with_action_clipping_and_rescaling(mut self, on: bool) -> OnPolicyEnv {
+        self.action_space = self.action_space.with_clipping_and_rescaling(on);
+        self
+    }
+
     /// `--nr-envs` copies of `--env`, with the running statistics `normalize` = (observations, rewards,
     /// gamma) asks for.
     pub fn new(

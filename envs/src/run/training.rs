@@ -1,7 +1,7 @@
 //! [`Training`]: a run's counters, logger, schedule and saved models.
 
 use super::stop::{self, Stopped};
-use super::{check_losses, evaluate, mean, stopped_by_env, Every};
+use super::{check_losses, evaluate_episodes, mean, stopped_by_env, Every};
 use crate::checkpoint::{
     Checkpointed, Counters, Latest, ModelInfo, NoExtras, ReplayColumns, Restored, TrainingState,
 };
@@ -13,6 +13,7 @@ use anyhow::{bail, Context, Result};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use serde_json::Value;
+use std::cell::Cell;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -41,6 +42,10 @@ pub struct Training {
     evaluation_seed: u64,
     acting_time: f64,
     optimizing_time: f64,
+    /// Time in `save_best`/`save_latest` since the last row (a `Cell`: saving only reads the run).
+    saving_time: Cell<f64>,
+    /// How long writing the previous row took (RL-X's `time/logging_time_prev`).
+    logging_time_prev: Option<f64>,
     env_failure: Option<anyhow::Error>,
 }
 
@@ -134,6 +139,8 @@ impl Training {
             evaluation_seed: number("seed", 0) as u64 + 1_000_000,
             acting_time: 0.0,
             optimizing_time: 0.0,
+            saving_time: Cell::new(0.0),
+            logging_time_prev: None,
             env_failure: None,
         })
     }
@@ -211,7 +218,8 @@ impl Training {
     }
 
     /// When an evaluation is due (`--evaluation-frequency`), runs `--evaluation-episodes` episodes of
-    /// `policy` (see [`evaluate`]) on the evaluation copy and logs their mean return and the time taken.
+    /// `policy` (see [`super::evaluate`]) on the evaluation copy and logs their mean return and length and
+    /// the time taken.
     pub fn evaluate_if_due(
         &mut self,
         policy: impl FnMut(&[f32], &mut [f32]) -> Result<()>,
@@ -221,9 +229,16 @@ impl Training {
             return Ok(());
         };
         let started = Instant::now();
-        let returns =
-            evaluate(env.as_mut(), self.evaluation_episodes, self.evaluation_seed, policy)?;
+        let episodes = evaluate_episodes(
+            env.as_mut(),
+            self.evaluation_episodes,
+            self.evaluation_seed,
+            policy,
+        )?;
+        let returns: Vec<f64> = episodes.iter().map(|&(r, _)| r).collect();
+        let lengths: Vec<f64> = episodes.iter().map(|&(_, l)| l as f64).collect();
         self.logger.add("eval/episode_return", mean(&returns));
+        self.logger.add("eval/episode_length", mean(&lengths));
         self.logger.add("time/evaluating_time", started.elapsed().as_secs_f64());
         Ok(())
     }
@@ -241,13 +256,16 @@ impl Training {
 
     /// Saves `models/best`; `extras` are what else the model needs (observation statistics, say).
     pub fn save_best(&self, agent: &impl Checkpointed, extras: impl Serialize) -> Result<()> {
+        let started = Instant::now();
         let info = self.model_info(extras);
         crate::checkpoint::save_model(
             &self.models.join("best"),
             &agent.variables(),
             &info,
             self.counters.global_step,
-        )
+        )?;
+        self.saving_time.set(self.saving_time.get() + started.elapsed().as_secs_f64());
+        Ok(())
     }
 
     /// With `--save-model`, saves `models/latest`: the model, Adam's moments, the counters, `rng`'s
@@ -274,6 +292,7 @@ impl Training {
         if !self.save_model && self.stopped_by().is_none() {
             return Ok(());
         }
+        let started = Instant::now();
         let (vars, info) = (agent.variables(), self.model_info(model_extras));
         let optimizers: Vec<(&str, &Adam)> =
             agent.optimizers().into_iter().map(|(n, o)| (n, &*o)).collect();
@@ -288,11 +307,13 @@ impl Training {
             replay_columns,
             extras: state_extras,
         };
-        crate::checkpoint::save_latest(&self.models.join("latest"), &latest)
+        crate::checkpoint::save_latest(&self.models.join("latest"), &latest)?;
+        self.saving_time.set(self.saving_time.get() + started.elapsed().as_secs_f64());
+        Ok(())
     }
 
-    /// Writes a log row when one is due (and at the end): `extra` metrics, the acting and optimizing time
-    /// since the last row, and the logger's own.
+    /// Writes a log row when one is due (and at the end): `extra` metrics, the acting, optimizing and saving
+    /// time since the last row, how long writing the previous row took, and the logger's own.
     pub fn log_if_due(&mut self, extra: &[(&str, f64)]) -> Result<()> {
         if self.log.due(self.counters.global_step)
             || self.counters.global_step >= self.total_timesteps
@@ -307,7 +328,13 @@ impl Training {
         self.logger.add_all(extra);
         self.logger.add("time/acting_time", self.acting_time);
         self.logger.add("time/optimizing_time", self.optimizing_time);
+        self.logger.add("time/saving_time", self.saving_time.replace(0.0));
+        if let Some(previous) = self.logging_time_prev {
+            self.logger.add("time/logging_time_prev", previous);
+        }
+        let started = Instant::now();
         self.logger.write(self.counters.global_step)?;
+        self.logging_time_prev = Some(started.elapsed().as_secs_f64());
         (self.acting_time, self.optimizing_time) = (0.0, 0.0);
         Ok(())
     }
