@@ -382,7 +382,8 @@ impl Agent {
         if !self.hp.action_clipping {
             // The penalty's temperature is unused: a zero gradient for it (what optax gives RL-X), which
             // leaves it and its Adam moments where they are.
-            let unused = (self.duals.log_penalty_temperature.as_tensor() * 0.0)?.sum_all()?;
+            let temperature = self.duals.log_penalty_temperature.as_tensor();
+            let unused = (temperature * temperature.zeros_like()?)?.sum_all()?;
             dual_loss = (dual_loss + unused)?;
         }
         let policy_grad_norm = self.policy_optimizer.minimize(&actor_loss)?;
@@ -461,20 +462,127 @@ impl Checkpointed for Agent {
 mod tests {
     use super::*;
     use clap::Parser;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
 
-    fn agent() -> Agent {
-        let config = crate::config::Config::parse_from([
-            "mpo",
-            "--nr-atoms",
-            "5",
-            "--v-min",
-            "-2",
-            "--v-max",
-            "2",
-        ]);
+    fn agent_with(flags: &[&str]) -> Agent {
+        let args = ["mpo", "--nr-atoms", "5", "--v-min", "-2", "--v-max", "2"];
+        let config = crate::config::Config::parse_from(args.iter().chain(flags));
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         Agent::new(&config.hp, 3, 2, &mut rng).unwrap()
+    }
+
+    fn agent() -> Agent {
+        agent_with(&[])
+    }
+
+    fn values(var: &Var) -> Vec<f32> {
+        var.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// A batch of 4 transitions of a 3-d observation, 2-d action env.
+    fn some_batch() -> (Batch, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut draw =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.5..1.5)).collect() };
+        let batch = Batch {
+            observations: draw(12),
+            next_observations: draw(12),
+            actions: draw(8),
+            rewards: draw(4),
+            terminations: vec![0.0; 4],
+            indices: vec![0, 1, 2, 3],
+        };
+        (batch, vec![0.99; 4])
+    }
+
+    /// RL-X's init: torso weights within 0.333 sqrt(3 / fan_in), zero biases everywhere; heads tiny (variance
+    /// 1e-4 / fan_in and 1e-5 / fan_in, truncated at 2 standard deviations).
+    #[test]
+    fn networks_start_as_rlx_initialises_them() {
+        let agent = agent_with(&["--nr-hidden-units", "64"]);
+        let torso = &agent.policy.torso;
+        let bound = |fan_in: f32| 0.333 * (3.0 / fan_in).sqrt() + 1e-6;
+        assert!(values(&torso.input.weight).iter().all(|w| w.abs() <= bound(3.0)));
+        for layer in &torso.hidden {
+            let w = values(&layer.weight);
+            assert!(w.iter().all(|w| w.abs() <= bound(64.0)));
+            assert!(w.iter().any(|w| w.abs() > 0.5 * bound(64.0)), "uniform over the whole range");
+        }
+        let critic_head = values(&agent.critic.head.weight);
+        let head_bound = 2.0 * (1e-5f32 / 64.0).sqrt() / 0.8796 + 1e-7;
+        assert!(critic_head.iter().all(|w| w.abs() <= head_bound), "critic head");
+        let mean_head = values(&agent.policy.mean.weight);
+        assert!(mean_head.iter().all(|w| w.abs() <= 2.0 * (1e-4f32 / 64.0).sqrt() / 0.8796 + 1e-7));
+        let biases = [&torso.input.bias, &agent.policy.mean.bias, &agent.critic.head.bias];
+        assert!(biases.iter().all(|b| values(b).iter().all(|&x| x == 0.0)));
+        assert!(agent
+            .critic
+            .torso
+            .hidden
+            .iter()
+            .all(|l| values(&l.bias).iter().all(|&x| x == 0.0)));
+    }
+
+    /// Evaluation and test mode act with the online policy (RL-X's): after an update moves it, the
+    /// deterministic action changes while the acting copy, not yet refreshed, still acts as before.
+    #[test]
+    fn evaluation_acts_with_the_online_policy() {
+        let mut agent = agent();
+        let obs = [0.3, -0.2, 0.9];
+        let (before, acting_before) = (
+            agent.act_deterministic(&obs, 3).unwrap(),
+            agent
+                .acting_policy
+                .forward(&batch(&obs, 3).unwrap())
+                .unwrap()
+                .0
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+        );
+        let (data, discounts) = some_batch();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for _ in 0..5 {
+            agent.update((&data, &discounts), 3, &mut rng).unwrap();
+        }
+        let acting_after: Vec<f32> = agent
+            .acting_policy
+            .forward(&batch(&obs, 3).unwrap())
+            .unwrap()
+            .0
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(acting_before, acting_after, "the acting copy waits for actor_update_period");
+        let online: Vec<f32> = agent
+            .policy
+            .forward(&batch(&obs, 3).unwrap())
+            .unwrap()
+            .0
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(agent.act_deterministic(&obs, 3).unwrap(), online);
+        assert_ne!(online, before, "the updates moved the online policy");
+    }
+
+    /// Without action clipping there is no out-of-bound penalty (RL-X): its temperature stays at its initial
+    /// value and logs 0; with clipping it learns.
+    #[test]
+    fn the_penalty_exists_only_with_action_clipping() {
+        let (data, discounts) = some_batch();
+        for (clipping, moves) in [("false", false), ("true", true)] {
+            let mut agent = agent_with(&["--action-clipping", clipping]);
+            let before = values(&agent.duals.log_penalty_temperature);
+            let mut rng = ChaCha8Rng::seed_from_u64(2);
+            let metrics = agent.update((&data, &discounts), 3, &mut rng).unwrap();
+            let after = values(&agent.duals.log_penalty_temperature);
+            assert_eq!(before != after, moves, "clipping {clipping}: {before:?} -> {after:?}");
+            assert_eq!(metrics.penalty_temperature > 0.0, moves, "clipping {clipping}");
+        }
     }
 
     /// The C51 projection keeps each row's mass and its mean (inside the support), and clips outside it.

@@ -24,8 +24,8 @@ fn mpo(args: &[&str]) -> Output {
 /// 20k steps, 32 units, a 1000-step warm-up, and the target and acting networks refreshed 4-5x as often as
 /// RL-X's defaults (every 25 updates and 200 steps instead of 100 and 1000): with the defaults the acting
 /// policy trails the learner by up to 1400 steps and Pendulum needs 30k steps at 64 units, 4x this test's
-/// CPU time. Measured means of the last 10 episodes: -222, -212, -181 (the M-step's KL bound on the standard
-/// deviation, 1e-6, keeps exploration near its initial 0.5 the whole run, so these are noisy episodes).
+/// CPU time. The M-step's KL bound on the standard deviation, 1e-6, keeps exploration near its initial 0.5 the
+/// whole run, so these are noisy episodes.
 fn pendulum_learns(seed: &str) {
     let runs = runs_dir(&format!("pendulum-{seed}"));
     let runs_arg = runs.to_str().unwrap();
@@ -121,4 +121,37 @@ fn trains_resumes_and_tests() {
     assert_eq!(returns.len(), 2);
     assert!(returns.iter().all(|r| r.is_finite()), "{returns:?}");
     std::fs::remove_dir_all(&runs).unwrap();
+}
+
+/// RL-X's observation normalisation: the statistics come from the sampled batches (observations and next
+/// observations of each update), not from the env's observations. So the saved count is 2 x batch x updates.
+#[test]
+fn observation_statistics_come_from_the_sampled_batches() {
+    let runs = runs_dir("normalizer");
+    let output = mpo(&[
+        "--env",
+        "pendulum",
+        "--total-timesteps",
+        "700",
+        "--learning-starts",
+        "300",
+        "--batch-size",
+        "64",
+        "--nr-hidden-units",
+        "16",
+        "--runs-dir",
+        runs.to_str().unwrap(),
+        "--run-name",
+        "run",
+    ]);
+    assert!(output.status.success());
+    let latest = runs.join("placeholder/placeholder/run/models/latest");
+    let read = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(latest.join(name)).unwrap()).unwrap()
+    };
+    let updates = read("training_state.json")["nr_updates"].as_f64().unwrap();
+    assert_eq!(updates, 100.0, "one update per 4 steps from step 300");
+    let count = read("config.json")["observation_normalizer"]["stats"]["count"].as_f64().unwrap();
+    assert_eq!(count, 2.0 * 64.0 * updates);
+    let _ = std::fs::remove_dir_all(&runs);
 }
