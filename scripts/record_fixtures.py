@@ -12,8 +12,13 @@ DeepMind Control traces (`dmc`) come from `dm-control==1.0.50` on the same MuJoC
 own random initial state (recorded as qpos/qvel, plus the reacher's target) and run whole 1000-step episodes.
 
 Atari traces (`atari`) are the raw ALE emulator of `ale-py==0.12.1`, frame by frame, without sticky actions.
+The preprocessing trace (`atari-preprocessing`) is Gymnasium's `AtariPreprocessing` (frame skip 4, max of the
+last two frames, 84x84 grayscale by OpenCV's area resize) over `ALE/Breakout-v5` with sticky actions (ALE's
+random seed 0), a fixed number of reset NOOPs, SB3's fire reset and its episodic-life continuation (one NOOP
+step, then FIRE and action 2): it needs `opencv-python-headless` (pinned in scripts/requirements-atari.txt)
+besides .venv's packages.
 
-Usage: scripts/fixtures [classic|mujoco|dmc|atari]  (runs this with the pinned packages of .venv)
+Usage: scripts/fixtures [classic|mujoco|dmc|atari|atari-preprocessing]  (the pinned packages of .venv)
 Output: envs/tests/fixtures/classic/<id>.json, envs/tests/fixtures/{mujoco,dmc,atari}/<id>.json.gz
 """
 
@@ -312,9 +317,72 @@ def record_atari(out):
         print(f"{game}: {len(frames)} frames, score {score}, {resets} game overs -> {path}")
 
 
+PREPROCESSING_NOOPS = 17
+PREPROCESSING_STEPS = 1500
+
+
+def record_atari_preprocessing(out):
+    """Breakout through Gymnasium's AtariPreprocessing until the game ends (or PREPROCESSING_STEPS steps):
+    random minimal-set actions; per step the action, reward, lives, terminated and the 84x84 frame's digest
+    (and every 10th step its pixels, hex); after each lost life the episodic-life reset's frame."""
+    out.mkdir(parents=True, exist_ok=True)
+    import ale_py
+    from ale_py import roms
+    from gymnasium.wrappers import AtariPreprocessing
+
+    gym.register_envs(ale_py)
+    env = gym.make("ALE/Breakout-v5", frameskip=1, repeat_action_probability=0.25)
+    # ALE's sticky-action generator from seed 0, as rlx-rs's AtariEnv::new seeds its emulator.
+    env.unwrapped.ale.setInt("random_seed", 0)
+    env.unwrapped.ale.loadROM(roms.get_rom_path("breakout"))
+    preprocessed = AtariPreprocessing(env, noop_max=0, frame_skip=4, screen_size=84,
+                                      terminal_on_life_loss=False, grayscale_obs=True)
+    preprocessed.reset()
+    for _ in range(PREPROCESSING_NOOPS):
+        env.step(0)
+
+    def frame_of(observation, t):
+        record = {"frame": fnv1a64(observation.tobytes())}
+        if t % 10 == 0:
+            record["pixels"] = observation.tobytes().hex()
+        return record
+
+    def fire_reset():
+        preprocessed.step(1)
+        observation, *_ = preprocessed.step(2)
+        return observation
+
+    reset = frame_of(fire_reset(), 0)
+    n = env.action_space.n
+    rng = np.random.default_rng(0)
+    lives = env.unwrapped.ale.lives()
+    steps = []
+    for t in range(PREPROCESSING_STEPS):
+        action = int(rng.integers(n))
+        observation, reward, terminated, truncated, _ = preprocessed.step(action)
+        step = {"action": action, "reward": float(reward), "lives": int(env.unwrapped.ale.lives()),
+                "game_over": bool(terminated), **frame_of(observation, t)}
+        steps.append(step)
+        if terminated or truncated:
+            break
+        if step["lives"] < lives:
+            # SB3's EpisodicLifeEnv (one NOOP step), then FireResetEnv (FIRE, action 2).
+            preprocessed.step(0)
+            step["reset"] = frame_of(fire_reset(), 0)
+        lives = step["lives"]
+    document = {"game": "breakout", "ale_py_version": ale_py.__version__, "gymnasium_version": gym.__version__,
+                "noops": PREPROCESSING_NOOPS, "minimal_actions": [int(a.value) for a in env.unwrapped._action_set],
+                "reset": reset, "steps": steps}
+    path = out / "breakout-preprocessing.json.gz"
+    with gzip.GzipFile(path, "wb", mtime=0) as f:
+        f.write((json.dumps(document, separators=(",", ":")).replace('{"action"', '\n{"action"') + "\n").encode())
+    score = sum(s["reward"] for s in steps)
+    print(f"breakout preprocessing: {len(steps)} steps, score {score}, game over {steps[-1]['game_over']} -> {path}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "dmc", "atari", "all"], default="all")
+    parser.add_argument("family", nargs="?", choices=["classic", "mujoco", "dmc", "atari", "atari-preprocessing", "all"], default="all")
     parser.add_argument("--out", default=pathlib.Path(__file__).resolve().parent.parent / "envs/tests/fixtures",
                         type=pathlib.Path)
     args = parser.parse_args()
@@ -326,6 +394,8 @@ def main():
         record_dmc(args.out / "dmc")
     if args.family in ("atari", "all"):
         record_atari(args.out / "atari")
+    if args.family in ("atari-preprocessing", "all"):
+        record_atari_preprocessing(args.out / "atari")
 
 
 def record_classic(out):

@@ -129,12 +129,17 @@ fn area_weights(source: usize, target: usize) -> Vec<Vec<(usize, f32)>> {
         .collect()
 }
 
-/// Shrinks grayscale frames to 84x84 by area averaging.
+/// Shrinks grayscale frames to 84x84 by area averaging, in OpenCV's order of operations (its INTER_AREA
+/// `ResizeArea_Invoker`, f32 throughout): each contributing source row is first summed horizontally, then
+/// the rows are added with their vertical weights, and the sum is rounded half to even. Float sums in
+/// another order differ in the last bit, which flips a pixel whenever the exact value sits near x.5.
 struct Resizer {
     rows: Vec<Vec<(usize, f32)>>,
     columns: Vec<Vec<(usize, f32)>>,
     width: usize,
-    row_buffer: Vec<f32>,
+    /// One source row summed horizontally, and the output row being accumulated.
+    horizontal: Vec<f32>,
+    sum: Vec<f32>,
 }
 
 impl Resizer {
@@ -143,23 +148,28 @@ impl Resizer {
             rows: area_weights(height, SIZE),
             columns: area_weights(width, SIZE),
             width,
-            row_buffer: vec![0.0; width],
+            horizontal: vec![0.0; SIZE],
+            sum: vec![0.0; SIZE],
         }
     }
 
     fn resize(&mut self, frame: &[u8], out: &mut [f32]) {
         for (o_row, row_weights) in self.rows.iter().enumerate() {
-            self.row_buffer.fill(0.0);
-            for &(r, w) in row_weights {
+            for (k, &(r, beta)) in row_weights.iter().enumerate() {
                 let source = &frame[r * self.width..(r + 1) * self.width];
-                for (acc, &p) in self.row_buffer.iter_mut().zip(source) {
-                    *acc += w * f32::from(p);
+                for (h, column_weights) in self.horizontal.iter_mut().zip(&self.columns) {
+                    *h = column_weights
+                        .iter()
+                        .fold(0.0, |acc, &(c, w)| acc + f32::from(source[c]) * w);
+                }
+                for (sum, &h) in self.sum.iter_mut().zip(&self.horizontal) {
+                    *sum = if k == 0 { beta * h } else { *sum + beta * h };
                 }
             }
             let target = &mut out[o_row * SIZE..(o_row + 1) * SIZE];
-            for (value, column_weights) in target.iter_mut().zip(&self.columns) {
-                let sum: f32 = column_weights.iter().map(|&(c, w)| w * self.row_buffer[c]).sum();
-                *value = sum.round().clamp(0.0, 255.0);
+            for (value, &sum) in target.iter_mut().zip(&self.sum) {
+                // Ties to even, as OpenCV's saturate_cast (cvRound) rounds.
+                *value = sum.round_ties_even().clamp(0.0, 255.0);
             }
         }
     }
@@ -431,6 +441,103 @@ mod tests {
         };
         assert!(env.last_frame == replay(right), "the reset's last screen is FIRE then RIGHT's");
         assert!(env.last_frame != replay(2), "and not FIRE then UP's");
+    }
+
+    fn fnv1a64(bytes: &[u8]) -> String {
+        let mut hash: u64 = 0xCBF2_9CE4_8422_2325;
+        for &b in bytes {
+            hash = (hash ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3);
+        }
+        format!("{hash:016x}")
+    }
+
+    /// The newest 84x84 frame of an observation, as bytes.
+    fn newest_frame(observation: &[f32]) -> Vec<u8> {
+        observation[(FRAME_STACK - 1) * SIZE * SIZE..].iter().map(|&v| v as u8).collect()
+    }
+
+    /// Gymnasium's `AtariPreprocessing` over ale-py (`scripts/record_fixtures.py atari-preprocessing`:
+    /// Breakout, sticky actions from ALE seed 0, 17 reset NOOPs, SB3's fire reset and episodic-life
+    /// continuation) against this env on the same actions: every step's clipped reward, lives, termination
+    /// and 84x84 frame (by digest; pixels kept every 10th step), the resets after lost lives included. The
+    /// step that ends the game is the one exception: Gymnasium keeps the previous step's frames when the
+    /// game ends before the last two frames of a skip, this env the game's final screen.
+    #[test]
+    fn preprocessing_matches_gymnasiums_atari_preprocessing() {
+        use std::io::Read;
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/atari/breakout-preprocessing.json.gz");
+        let mut text = String::new();
+        flate2::read::GzDecoder::new(std::fs::File::open(&path).unwrap())
+            .read_to_string(&mut text)
+            .unwrap();
+        let fixture: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let mut env = AtariEnv::new("ALE/Breakout-v5", roms_dir().join("breakout.bin")).unwrap();
+        let minimal: Vec<i64> = fixture["minimal_actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_i64().unwrap())
+            .collect();
+        assert_eq!(
+            env.emulator.minimal_actions().iter().map(|&a| i64::from(a)).collect::<Vec<_>>(),
+            minimal
+        );
+        // A generator whose first draw is the fixture's NOOP count (the env draws it at its first reset).
+        let noops = fixture["noops"].as_u64().unwrap() as u32;
+        let seed = (0..)
+            .find(|&k| ChaCha8Rng::seed_from_u64(k).random_range(1..=NOOP_MAX) == noops)
+            .unwrap();
+        env.rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut observation = vec![0.0; FRAME_STACK * SIZE * SIZE];
+        let mut info = vec![0.0];
+        env.reset(None, &mut observation).unwrap();
+        let same_frame = |observation: &[f32], expected: &serde_json::Value, context: &str| {
+            let frame = newest_frame(observation);
+            if let Some(pixels) = expected["pixels"].as_str() {
+                let differing = (0..frame.len())
+                    .filter(|&i| {
+                        u8::from_str_radix(&pixels[2 * i..2 * i + 2], 16).unwrap() != frame[i]
+                    })
+                    .count();
+                assert_eq!(differing, 0, "{context}: {differing} of 7056 pixels differ");
+            }
+            assert_eq!(fnv1a64(&frame), expected["frame"].as_str().unwrap(), "{context}: frame");
+        };
+        same_frame(&observation, &fixture["reset"], "the first reset");
+        let steps = fixture["steps"].as_array().unwrap();
+        assert!(steps.len() > 100 && steps.last().unwrap()["game_over"] == true);
+        let mut lives_lost = 0;
+        for (t, expected) in steps.iter().enumerate() {
+            let context = format!("step {t}");
+            let action = expected["action"].as_f64().unwrap() as f32;
+            let step = env.step(&[action], &mut observation, &mut info).unwrap();
+            let reward = expected["reward"].as_f64().unwrap();
+            assert_eq!(
+                step.reward,
+                reward.signum() * f64::from(reward != 0.0),
+                "{context}: reward"
+            );
+            assert_eq!(info[0], expected["lives"].as_f64().unwrap(), "{context}: lives");
+            let game_over = expected["game_over"].as_bool().unwrap();
+            if game_over {
+                assert!(
+                    step.terminated && env.finished_episode().is_some(),
+                    "{context}: game over"
+                );
+                break;
+            }
+            same_frame(&observation, expected, &context);
+            if let Some(reset) = expected.get("reset") {
+                assert!(step.terminated, "{context}: a lost life ends the training episode");
+                env.reset(None, &mut observation).unwrap();
+                same_frame(&observation, reset, &format!("{context}: the reset after a lost life"));
+                lives_lost += 1;
+            } else {
+                assert!(!step.terminated, "{context}: not terminated");
+            }
+        }
+        assert_eq!(lives_lost, 4, "Breakout's five lives: four continuations, then the game ends");
     }
 
     #[test]
