@@ -19,6 +19,49 @@ pub struct EnvSpec {
     pub reward_threshold: Option<f64>,
     /// Names of the per-step `info` values (reward components and diagnostics), in the order `step` writes them.
     pub info_names: Vec<String>,
+    /// Which observation values the policy and the critic see (RL-X's `policy_observation_indices` and
+    /// `critic_observation_indices`, for asymmetric actor-critics); by default both see all of them.
+    pub observation_indices: ObservationIndices,
+}
+
+/// The observation values a policy and a critic take, as indices into the flat observation (RL-X's
+/// `policy_observation_indices` and `critic_observation_indices`). `None`: all of them, in order. Indices
+/// may repeat or come in any order, as RL-X's `x[..., indices]` allows.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ObservationIndices {
+    pub policy: Option<Vec<usize>>,
+    pub critic: Option<Vec<usize>>,
+}
+
+impl ObservationIndices {
+    /// An error naming the list and the index when a list is empty or points past `obs_dim` values.
+    pub fn check(&self, obs_dim: usize) -> Result<()> {
+        for (name, list) in [("policy", &self.policy), ("critic", &self.critic)] {
+            let Some(list) = list else { continue };
+            if list.is_empty() {
+                bail!("{name}_observation_indices is empty: give at least one index, or none to use every value");
+            }
+            if let Some(bad) = list.iter().find(|&&i| i >= obs_dim) {
+                bail!("{name}_observation_indices has {bad}, but observations have {obs_dim} values (0..{obs_dim})");
+            }
+        }
+        Ok(())
+    }
+
+    /// Values the policy takes per observation.
+    pub fn policy_dim(&self, obs_dim: usize) -> usize {
+        self.policy.as_ref().map_or(obs_dim, Vec::len)
+    }
+
+    /// Values the critic takes per observation.
+    pub fn critic_dim(&self, obs_dim: usize) -> usize {
+        self.critic.as_ref().map_or(obs_dim, Vec::len)
+    }
+
+    /// Whether either list is given.
+    pub fn any(&self) -> bool {
+        self.policy.is_some() || self.critic.is_some()
+    }
 }
 
 /// The outcome of one step, besides the observation and info the step wrote into its buffers.

@@ -40,7 +40,7 @@ pub mod socket;
 pub mod spaces;
 pub mod vector;
 
-pub use env::{Env, EnvSpec, PhysicalState, Step, TimeLimit};
+pub use env::{Env, EnvSpec, ObservationIndices, PhysicalState, Step, TimeLimit};
 pub use registry::{lookup, make, registered, require_action_space, require_vector_observations};
 pub use spaces::{Space, SpaceKind};
 pub use vector::{EnvArgs, EpisodeEnd, VecEnv, VecStep};

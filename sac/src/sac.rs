@@ -8,9 +8,11 @@ use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
 use envs::nn::{
-    batch, on_two_threads, polyak_update, sac_metrics, Adam, Temperature, PARALLEL_MIN_UNITS,
+    batch, on_two_threads, polyak_update, sac_metrics, Adam, InputColumns, Temperature,
+    PARALLEL_MIN_UNITS,
 };
 use envs::replay_buffer::Batch;
+use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
 
 /// What one update logs, under RL-X's names.
@@ -78,18 +80,30 @@ impl Checkpointed for Agent {
 }
 
 impl Agent {
+    /// The agent for `obs_dim`-value observations, of which the policy and the critics see what `indices`
+    /// selects (all of them by default).
     pub fn new(
         hp: &Hyperparameters,
-        obs_dim: usize,
+        (obs_dim, indices): (usize, &ObservationIndices),
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy =
-            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let policy_input = InputColumns::new(indices.policy.as_deref())?;
+        let policy = Policy::new(
+            indices.policy_dim(obs_dim),
+            action_dim,
+            hidden,
+            (hp.log_std_min, hp.log_std_max),
+            rng,
+        )?
+        .with_input(policy_input);
+        let critic_input = || -> Result<(usize, InputColumns)> {
+            Ok((indices.critic_dim(obs_dim), InputColumns::new(indices.critic.as_deref())?))
+        };
         let critics = [
-            Critic::new(obs_dim, action_dim, hidden, rng)?,
-            Critic::new(obs_dim, action_dim, hidden, rng)?,
+            Critic::new(critic_input()?, action_dim, hidden, rng)?,
+            Critic::new(critic_input()?, action_dim, hidden, rng)?,
         ];
         let target_critics = [critics[0].duplicate()?, critics[1].duplicate()?];
         let critic_vars = critics.iter().flat_map(Critic::vars).collect();
@@ -188,6 +202,36 @@ impl Agent {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// An asymmetric actor-critic (RL-X's observation indices): with the policy on values 0 and 1 of three,
+    /// changing value 2 leaves every action as it was and moves the critics' Q.
+    #[test]
+    fn the_policy_ignores_a_critic_only_input() {
+        use clap::Parser;
+        use rand::SeedableRng;
+        let config = crate::config::Config::parse_from(["sac", "--nr-hidden-units", "8"]);
+        let indices = ObservationIndices { policy: Some(vec![0, 1]), critic: None };
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let agent = Agent::new(&config.hp, (3, &indices), 2, &mut rng).unwrap();
+        let (seen, changed) = ([0.3, -0.7, 0.1], [0.3, -0.7, 5.0]);
+        assert_eq!(
+            agent.act_deterministic(&seen).unwrap(),
+            agent.act_deterministic(&changed).unwrap()
+        );
+        let sample = |obs: &[f32]| agent.act(obs, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+        assert_eq!(sample(&seen), sample(&changed), "the same noise, the same action");
+        let q = |obs: &[f32]| {
+            let obs = batch(obs, 3).unwrap();
+            let action = Tensor::new(&[[0.2f32, -0.1]], &Device::Cpu).unwrap();
+            agent.critics[0].q(&obs, &action, false).unwrap().to_vec1::<f32>().unwrap()[0]
+        };
+        assert_ne!(q(&seen), q(&changed), "the critic sees value 2");
+        assert_eq!(
+            agent.policy.trunk.layers[0].weight.dims()[0],
+            2,
+            "the policy's first layer takes 2"
+        );
+    }
 
     fn tensor(values: &[f32]) -> Tensor {
         Tensor::new(values, &Device::Cpu).unwrap()

@@ -212,6 +212,7 @@ impl AtariEnv {
             max_episode_steps: None,
             reward_threshold: None,
             info_names: vec!["lives".into()],
+            observation_indices: Default::default(),
         };
         Ok(AtariEnv {
             spec,

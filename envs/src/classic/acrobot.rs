@@ -88,6 +88,7 @@ impl Acrobot {
                 max_episode_steps: Some(500),
                 reward_threshold: Some(-100.0),
                 info_names: vec![],
+                observation_indices: Default::default(),
             },
             state: [0.0; 4],
             rng: super::unseeded_rng(),

@@ -49,6 +49,7 @@ impl CartPole {
                 max_episode_steps: Some(500),
                 reward_threshold: Some(475.0),
                 info_names: vec![],
+                observation_indices: Default::default(),
             },
             state: [0.0; 4],
             rng: super::unseeded_rng(),

@@ -40,6 +40,7 @@ impl MountainCar {
                 max_episode_steps: Some(200),
                 reward_threshold: Some(-110.0),
                 info_names: vec![],
+                observation_indices: Default::default(),
             },
             state: [0.0; 2],
             rng: super::unseeded_rng(),

@@ -43,6 +43,7 @@ impl MountainCarContinuous {
                 max_episode_steps: Some(999),
                 reward_threshold: Some(90.0),
                 info_names: vec![],
+                observation_indices: Default::default(),
             },
             state: [0.0; 2],
             state_is_f32: false,

@@ -46,6 +46,7 @@ impl Pendulum {
                 max_episode_steps: Some(200),
                 reward_threshold: None,
                 info_names: vec![],
+                observation_indices: Default::default(),
             },
             state: [0.0; 2],
             rng: super::unseeded_rng(),

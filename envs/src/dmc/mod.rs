@@ -314,6 +314,7 @@ impl<T: Task> DmcEnv<T> {
             max_episode_steps: Some(EPISODE_STEPS),
             reward_threshold: None,
             info_names: Vec::new(),
+            observation_indices: Default::default(),
         };
         Ok(DmcEnv { spec, physics, task })
     }

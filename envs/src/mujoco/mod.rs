@@ -292,6 +292,7 @@ impl<T: Task> MujocoEnv<T> {
             max_episode_steps: Some(meta.max_episode_steps),
             reward_threshold: meta.reward_threshold,
             info_names: task.info_names().iter().map(|n| n.to_string()).collect(),
+            observation_indices: Default::default(),
         };
         Ok(MujocoEnv { spec, sim, task })
     }

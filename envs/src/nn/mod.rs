@@ -11,6 +11,7 @@
 //! - [`ensemble`]: a whole critic ensemble as one op ([`EnsembleMlp`]), one layer of it ([`EnsembleLinear`]).
 //! - [`activations`]: tanh, exp and ELU with vectorised approximations; LayerNorm + tanh; dropout + LayerNorm.
 //! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames.
+//! - [`columns`]: the observation values a network takes (asymmetric actor-critics).
 //! - [`optimizer`]: [`Adam`] (optionally behind global-norm clipping), [`polyak_update`], [`copy_vars`].
 //! - [`init`]: PyTorch's default uniform init, orthogonal matrices, variance scaling.
 //! - [`policies`]: the two policy families the algorithms share: SAC's tanh-squashed Gaussian with its
@@ -18,6 +19,7 @@
 
 pub mod activations;
 pub mod cnn;
+pub mod columns;
 pub mod ensemble;
 pub mod init;
 pub mod linear;
@@ -26,6 +28,7 @@ pub mod policies;
 
 pub use activations::{DropoutLayerNorm, Elu, Exp, LayerNormTanh, Tanh};
 pub use cnn::{NatureCnn, Torso};
+pub use columns::InputColumns;
 pub use ensemble::{Ensemble, EnsembleLinear, EnsembleMlp};
 pub use linear::{Activation, FusedLinear, Linear, Mlp};
 pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};

@@ -22,6 +22,8 @@ pub struct SquashedGaussianPolicy {
     pub log_std_min: f64,
     pub log_std_max: f64,
     action_dim: usize,
+    /// The observation values the policy takes (all by default).
+    pub input: super::InputColumns,
 }
 
 /// A batch of actions drawn by a [`SquashedGaussianPolicy`].
@@ -33,7 +35,8 @@ pub struct SquashedSample {
 }
 
 impl SquashedGaussianPolicy {
-    /// Two hidden layers of `hidden` units, PyTorch's default init (trunk, then the mean and log-std heads).
+    /// Two hidden layers of `hidden` units, PyTorch's default init (trunk, then the mean and log-std heads),
+    /// on `obs_dim` inputs (with [`SquashedGaussianPolicy::with_input`], the selected columns' count).
     pub fn new(
         obs_dim: usize,
         action_dim: usize,
@@ -53,12 +56,19 @@ impl SquashedGaussianPolicy {
             log_std_min,
             log_std_max,
             action_dim,
+            input: super::InputColumns::default(),
         })
+    }
+
+    /// The policy sees only these columns of each observation (RL-X's `policy_observation_indices`).
+    pub fn with_input(mut self, input: super::InputColumns) -> SquashedGaussianPolicy {
+        self.input = input;
+        self
     }
 
     /// Mean and clipped log standard deviation of the Gaussian before the squash.
     fn gaussian(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let h = self.trunk.forward(obs)?.relu()?;
+        let h = self.trunk.forward(&self.input.select(obs)?)?.relu()?;
         let mean = self.mean.forward(&h)?;
         let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
         Ok((mean, log_std))

@@ -16,7 +16,7 @@
 
 mod framing;
 
-use crate::env::{Env, EnvSpec, Step};
+use crate::env::{Env, EnvSpec, ObservationIndices, Step};
 use crate::logging::log_line;
 use crate::spaces::Space;
 use anyhow::{bail, Context, Result};
@@ -75,6 +75,8 @@ struct Handshake {
     action_count: usize,
     observation_count: usize,
     extra_value_names: Vec<String>,
+    /// `policyObservationIndices` and `criticObservationIndices`, if the client sent them.
+    observation_indices: ObservationIndices,
     framing: Framing,
 }
 
@@ -96,8 +98,17 @@ impl Handshake {
     /// A short description for logs and errors.
     fn describe(&self) -> String {
         format!(
-            "{} actions, {} observations, extra values {:?}",
-            self.action_count, self.observation_count, self.extra_value_names
+            "{} actions, {} observations, extra values {:?}{}",
+            self.action_count,
+            self.observation_count,
+            self.extra_value_names,
+            match self.observation_indices.any() {
+                true => format!(
+                    ", policy observation indices {:?}, critic observation indices {:?}",
+                    self.observation_indices.policy, self.observation_indices.critic
+                ),
+                false => String::new(),
+            }
         )
     }
 }
@@ -307,6 +318,7 @@ impl SocketEnv {
             max_episode_steps: None,
             reward_threshold: None,
             info_names: handshake.extra_value_names.clone(),
+            observation_indices: handshake.observation_indices.clone(),
         };
         Ok(SocketEnv {
             spec,
@@ -570,6 +582,7 @@ impl Handshake {
         self.action_count == other.action_count
             && self.observation_count == other.observation_count
             && self.extra_value_names == other.extra_value_names
+            && self.observation_indices == other.observation_indices
     }
 }
 
@@ -609,10 +622,25 @@ fn parse_handshake(value: &Value, max_values: usize) -> Result<Handshake> {
             bail!("binaryVersion {v} is not supported; this server speaks version {BINARY_VERSION}")
         }
     };
+    let observation_count = count("observationCount")?;
+    let indices = |key: &str| -> Result<Option<Vec<usize>>> {
+        match value.get(key) {
+            None => Ok(None),
+            Some(list) => serde_json::from_value::<Vec<usize>>(list.clone())
+                .map(Some)
+                .with_context(|| format!("`{key}` must be an array of non-negative integers")),
+        }
+    };
+    let observation_indices = ObservationIndices {
+        policy: indices("policyObservationIndices")?,
+        critic: indices("criticObservationIndices")?,
+    };
+    observation_indices.check(observation_count)?;
     Ok(Handshake {
         action_count: count("actionCount")?,
-        observation_count: count("observationCount")?,
+        observation_count,
         extra_value_names,
+        observation_indices,
         framing,
     })
 }
