@@ -8,8 +8,9 @@ use crate::networks::{CriticEnsemble, Policy};
 use anyhow::{bail, Result};
 use candle_core::{Tensor, Var, D};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, sac_metrics, Adam, CriticSteps, Temperature};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, CriticSteps, InputColumns, Temperature};
 use envs::replay_buffer::Batch;
+use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
 
 /// What one update round logs, under RL-X's names.
@@ -46,15 +47,23 @@ pub fn truncated_mean_target(
 }
 
 impl Agent {
+    /// The agent for `obs_dim`-value observations, of which the policy and the critics see what `indices`
+    /// selects (all of them by default).
     pub fn new(
         hp: &Hyperparameters,
-        obs_dim: usize,
+        (obs_dim, indices): (usize, &ObservationIndices),
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy =
-            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let policy = Policy::new(
+            indices.policy_dim(obs_dim),
+            action_dim,
+            hidden,
+            (hp.log_std_min, hp.log_std_max),
+            rng,
+        )?
+        .with_input(InputColumns::new(indices.policy.as_deref())?);
         let (nets, heads) = (hp.ensemble_size as usize, hp.nr_heads_per_net as usize);
         let pooled = nets * heads;
         if hp.nr_dropped_q_values as usize >= pooled {
@@ -63,7 +72,16 @@ impl Agent {
                 hp.nr_dropped_q_values
             );
         }
-        let critics = CriticEnsemble::new((nets, heads), (obs_dim, action_dim, hidden), rng)?;
+        let critics = CriticEnsemble::new(
+            (nets, heads),
+            (
+                indices.critic_dim(obs_dim),
+                InputColumns::new(indices.critic.as_deref())?,
+                action_dim,
+                hidden,
+            ),
+            rng,
+        )?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),

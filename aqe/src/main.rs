@@ -94,12 +94,8 @@ fn train(config: &Config) -> Result<()> {
 
 /// Builds the agent, from `--load-model` if given (checking it fits the env).
 fn make_agent(config: &Config, spec: &envs::EnvSpec, rng: &mut ChaCha8Rng) -> Result<Agent> {
-    let agent = Agent::new(
-        &config.hp,
-        spec.observation_space.flat_dim(),
-        spec.action_space.flat_dim(),
-        rng,
-    )?;
+    let observations = (spec.observation_space.flat_dim(), &spec.observation_indices);
+    let agent = Agent::new(&config.hp, observations, spec.action_space.flat_dim(), rng)?;
     if let Some(dir) = &config.runner.load_model {
         checkpoint::load_model::<Hyperparameters, NoExtras>(dir, ALGORITHM, spec, &agent)?;
     }

@@ -4,7 +4,7 @@
 
 use anyhow::Result;
 use candle_core::{Tensor, Var, D};
-use envs::nn::Ensemble;
+use envs::nn::{Ensemble, InputColumns};
 use rand_chacha::ChaCha8Rng;
 
 pub use envs::nn::SquashedGaussianPolicy as Policy;
@@ -12,22 +12,24 @@ pub use envs::nn::SquashedGaussianPolicy as Policy;
 /// Q(s, a): `members` critics of two ReLU hidden layers, each with `heads` Q-value outputs.
 pub struct CriticEnsemble {
     pub ensemble: Ensemble,
+    /// The observation values the critics take (all by default).
+    pub input: InputColumns,
 }
 
 impl CriticEnsemble {
     /// Each member initialised as its own PyTorch-default MLP, member after member.
     pub fn new(
         (members, heads): (usize, usize),
-        (obs_dim, action_dim, hidden): (usize, usize, usize),
+        (obs_dim, input, action_dim, hidden): (usize, InputColumns, usize, usize),
         rng: &mut ChaCha8Rng,
     ) -> Result<CriticEnsemble> {
         let sizes = [obs_dim + action_dim, hidden, hidden, heads];
-        Ok(CriticEnsemble { ensemble: Ensemble::pytorch_default(members, &sizes, rng)? })
+        Ok(CriticEnsemble { ensemble: Ensemble::pytorch_default(members, &sizes, rng)?, input })
     }
 
     /// Every member's Q values, (members, batch, heads); `frozen`: gradients reach the action only.
     pub fn q(&self, obs: &Tensor, action: &Tensor, frozen: bool) -> Result<Tensor> {
-        let input = Tensor::cat(&[obs, action], D::Minus1)?;
+        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
         Ok(match frozen {
             true => self.ensemble.forward_frozen(&input)?,
             false => self.ensemble.forward(&input)?,
@@ -40,6 +42,6 @@ impl CriticEnsemble {
 
     /// A copy whose weights are separate variables (the target critics).
     pub fn duplicate(&self) -> Result<CriticEnsemble> {
-        Ok(CriticEnsemble { ensemble: self.ensemble.duplicate()? })
+        Ok(CriticEnsemble { ensemble: self.ensemble.duplicate()?, input: self.input.clone() })
     }
 }

@@ -8,8 +8,9 @@ use crate::networks::{CriticEnsemble, Policy};
 use anyhow::{bail, Result};
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, sac_metrics, Adam, CriticSteps, Temperature};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, CriticSteps, InputColumns, Temperature};
 use envs::replay_buffer::Batch;
+use envs::ObservationIndices;
 use rand::seq::index::sample as sample_indices;
 use rand_chacha::ChaCha8Rng;
 
@@ -49,15 +50,23 @@ pub fn subset_min_target(
 }
 
 impl Agent {
+    /// The agent for `obs_dim`-value observations, of which the policy and the critics see what `indices`
+    /// selects (all of them by default).
     pub fn new(
         hp: &Hyperparameters,
-        obs_dim: usize,
+        (obs_dim, indices): (usize, &ObservationIndices),
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy =
-            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let policy = Policy::new(
+            indices.policy_dim(obs_dim),
+            action_dim,
+            hidden,
+            (hp.log_std_min, hp.log_std_max),
+            rng,
+        )?
+        .with_input(InputColumns::new(indices.policy.as_deref())?);
         let nets = hp.ensemble_size as usize;
         if hp.in_target_minimization_size > hp.ensemble_size {
             bail!(
@@ -65,8 +74,17 @@ impl Agent {
                 hp.in_target_minimization_size
             );
         }
-        let critics =
-            CriticEnsemble::new(nets, (obs_dim, action_dim, hidden), hp.dropout_rate, rng)?;
+        let critics = CriticEnsemble::new(
+            nets,
+            (
+                indices.critic_dim(obs_dim),
+                InputColumns::new(indices.critic.as_deref())?,
+                action_dim,
+                hidden,
+            ),
+            hp.dropout_rate,
+            rng,
+        )?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),

@@ -5,7 +5,9 @@
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var, D};
-use envs::nn::{Activation, DropoutLayerNorm, EnsembleLinear, Linear, Mlp, PARALLEL_MIN_UNITS};
+use envs::nn::{
+    Activation, DropoutLayerNorm, EnsembleLinear, InputColumns, Linear, Mlp, PARALLEL_MIN_UNITS,
+};
 use rand_chacha::ChaCha8Rng;
 
 pub use envs::nn::SquashedGaussianPolicy as Policy;
@@ -31,6 +33,8 @@ pub struct CriticEnsemble {
     pub norms: Vec<EnsembleNorm>,
     dropout_rate: f64,
     parallel: bool,
+    /// The observation values the critics take (all by default).
+    pub input: InputColumns,
 }
 
 /// A layer's weights as the forward pass uses them: tracked, or cut from the graph.
@@ -40,7 +44,7 @@ impl CriticEnsemble {
     /// Each member's linear layers initialised as its own PyTorch-default MLP, member after member.
     pub fn new(
         members: usize,
-        (obs_dim, action_dim, hidden): (usize, usize, usize),
+        (obs_dim, input, action_dim, hidden): (usize, InputColumns, usize, usize),
         dropout_rate: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<CriticEnsemble> {
@@ -69,7 +73,13 @@ impl CriticEnsemble {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(CriticEnsemble { layers, norms, dropout_rate, parallel: hidden >= PARALLEL_MIN_UNITS })
+        Ok(CriticEnsemble {
+            layers,
+            norms,
+            dropout_rate,
+            parallel: hidden >= PARALLEL_MIN_UNITS,
+            input,
+        })
     }
 
     pub fn members(&self) -> usize {
@@ -83,7 +93,7 @@ impl CriticEnsemble {
         action: &Tensor,
         rng: &mut ChaCha8Rng,
     ) -> Result<Tensor> {
-        let mut h = Tensor::cat(&[obs, action], D::Minus1)?;
+        let mut h = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
         for (i, (weight, bias)) in layers.iter().enumerate() {
             let linear = EnsembleLinear { parallel: self.parallel };
             h = h.apply_op3(weight, bias, linear)?;
@@ -170,6 +180,7 @@ impl CriticEnsemble {
                 .collect::<Result<_>>()?,
             dropout_rate: self.dropout_rate,
             parallel: self.parallel,
+            input: self.input.clone(),
         })
     }
 }

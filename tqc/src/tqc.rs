@@ -8,8 +8,9 @@ use crate::quantile_loss::QuantileHuberLoss;
 use anyhow::{bail, Result};
 use candle_core::{Tensor, Var, D};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, polyak_update, sac_metrics, Adam, Temperature};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, InputColumns, Temperature};
 use envs::replay_buffer::Batch;
+use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
 
 /// What one update logs, under RL-X's names.
@@ -68,15 +69,23 @@ impl Checkpointed for Agent {
 }
 
 impl Agent {
+    /// The agent for `obs_dim`-value observations, of which the policy and the critics see what `indices`
+    /// selects (all of them by default).
     pub fn new(
         hp: &Hyperparameters,
-        obs_dim: usize,
+        (obs_dim, indices): (usize, &ObservationIndices),
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy =
-            Policy::new(obs_dim, action_dim, hidden, (hp.log_std_min, hp.log_std_max), rng)?;
+        let policy = Policy::new(
+            indices.policy_dim(obs_dim),
+            action_dim,
+            hidden,
+            (hp.log_std_min, hp.log_std_max),
+            rng,
+        )?
+        .with_input(InputColumns::new(indices.policy.as_deref())?);
         let (nets, atoms) = (hp.ensemble_size as usize, hp.nr_atoms_per_net as usize);
         let dropped = nets * hp.nr_dropped_atoms_per_net as usize;
         if dropped >= nets * atoms {
@@ -85,7 +94,16 @@ impl Agent {
                 hp.nr_dropped_atoms_per_net
             );
         }
-        let critics = CriticEnsemble::new((nets, atoms), (obs_dim, action_dim, hidden), rng)?;
+        let critics = CriticEnsemble::new(
+            (nets, atoms),
+            (
+                indices.critic_dim(obs_dim),
+                InputColumns::new(indices.critic.as_deref())?,
+                action_dim,
+                hidden,
+            ),
+            rng,
+        )?;
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critics.vars(), hp.learning_rate),
