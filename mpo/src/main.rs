@@ -235,7 +235,8 @@ fn make_agent(
     rng: &mut ChaCha8Rng,
 ) -> Result<(Agent, Option<UnclippedNormalizer>)> {
     let obs_dim = spec.observation_space.flat_dim();
-    let agent = Agent::new(&config.hp, obs_dim, spec.action_space.flat_dim(), rng)?;
+    let observations = (obs_dim, &spec.observation_indices);
+    let agent = Agent::new(&config.hp, observations, spec.action_space.flat_dim(), rng)?;
     let mut normalizer =
         config.hp.enable_observation_normalization.then(|| UnclippedNormalizer::new(obs_dim));
     if let Some(dir) = &config.runner.load_model {

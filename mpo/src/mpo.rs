@@ -9,8 +9,9 @@ use crate::networks::{log_softmax, softplus, Critic, Policy};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{batch, copy_vars, standard_normal, Adam, Exp};
+use envs::nn::{batch, copy_vars, standard_normal, Adam, Exp, InputColumns};
 use envs::replay_buffer::Batch;
+use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
 
 /// Scalars of one update, for logging (RL-X's names in `main`).
@@ -136,9 +137,11 @@ fn gaussian_log_prob(x: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> 
 }
 
 impl Agent {
+    /// The agent for `obs_dim`-value observations, of which the policy and the critic see what `indices`
+    /// selects (all of them by default).
     pub fn new(
         hp: &Hyperparameters,
-        obs_dim: usize,
+        (obs_dim, indices): (usize, &ObservationIndices),
         action_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
@@ -148,9 +151,13 @@ impl Agent {
             anyhow::bail!("--v-min ({}) must be below --v-max ({})", hp.v_min, hp.v_max);
         }
         let scales = (hp.policy_init_scale, hp.policy_min_scale);
-        let policy = Policy::new(obs_dim, action_dim, hidden, scales, rng, &device)?;
-        let critic =
-            Critic::new(obs_dim, action_dim, (hidden, hp.nr_atoms as usize), rng, &device)?;
+        let policy_input =
+            (indices.policy_dim(obs_dim), InputColumns::new(indices.policy.as_deref())?);
+        let policy = Policy::new(policy_input, action_dim, hidden, scales, rng, &device)?;
+        let critic_input =
+            (indices.critic_dim(obs_dim), InputColumns::new(indices.critic.as_deref())?);
+        let atoms = (hidden, hp.nr_atoms as usize);
+        let critic = Critic::new(critic_input, action_dim, atoms, rng, &device)?;
         let constant = |value: f64, n: usize| -> Result<Var> {
             Ok(Var::from_tensor(&Tensor::full(value as f32, n, &device)?)?)
         };
@@ -468,7 +475,7 @@ mod tests {
         let args = ["mpo", "--nr-atoms", "5", "--v-min", "-2", "--v-max", "2"];
         let config = crate::config::Config::parse_from(args.iter().chain(flags));
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        Agent::new(&config.hp, 3, 2, &mut rng).unwrap()
+        Agent::new(&config.hp, (3, &ObservationIndices::default()), 2, &mut rng).unwrap()
     }
 
     fn agent() -> Agent {

@@ -4,7 +4,7 @@
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var, D};
-use envs::nn::{duplicate_vars, Elu, Exp, LayerNormTanh, Linear};
+use envs::nn::{duplicate_vars, Elu, Exp, InputColumns, LayerNormTanh, Linear};
 use rand_chacha::ChaCha8Rng;
 
 /// LayerNorm's learned scale (init 1) and shift (init 0); applied with the tanh after it by `layer_norm_tanh`.
@@ -85,11 +85,14 @@ pub struct Policy {
     pub scale: Linear,
     init_scale: f64,
     min_scale: f64,
+    /// The observation values the policy takes (all by default).
+    pub input: InputColumns,
 }
 
 impl Policy {
+    /// `input` selects `obs_dim` values of each observation.
     pub fn new(
-        obs_dim: usize,
+        (obs_dim, input): (usize, InputColumns),
         action_dim: usize,
         hidden: usize,
         (init_scale, min_scale): (f64, f64),
@@ -102,12 +105,12 @@ impl Policy {
         let small = |rng: &mut ChaCha8Rng| {
             Linear::variance_scaling_truncated_normal(hidden, action_dim, 1e-4, rng)
         };
-        Ok(Policy { torso, mean: small(rng)?, scale: small(rng)?, init_scale, min_scale })
+        Ok(Policy { torso, mean: small(rng)?, scale: small(rng)?, init_scale, min_scale, input })
     }
 
     /// Mean and standard deviation, each (batch, action_dim).
     pub fn forward(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
-        let h = self.torso.forward(obs)?;
+        let h = self.torso.forward(&self.input.select(obs)?)?;
         let mean = self.mean.forward(&h)?;
         let softplus_zero = std::f64::consts::LN_2;
         let std = softplus(&self.scale.forward(&h)?)?
@@ -131,6 +134,7 @@ impl Policy {
             scale: Linear::from_vars(&vars[10..12]),
             init_scale: self.init_scale,
             min_scale: self.min_scale,
+            input: self.input.clone(),
         })
     }
 }
@@ -151,11 +155,14 @@ pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
 pub struct Critic {
     pub torso: Torso,
     pub head: Linear,
+    /// The observation values the critic takes (all by default).
+    pub input: InputColumns,
 }
 
 impl Critic {
+    /// `input` selects `obs_dim` values of each observation.
     pub fn new(
-        obs_dim: usize,
+        (obs_dim, input): (usize, InputColumns),
         action_dim: usize,
         (hidden, nr_atoms): (usize, usize),
         rng: &mut ChaCha8Rng,
@@ -165,12 +172,13 @@ impl Critic {
             torso: Torso::new(obs_dim + action_dim, hidden, rng, device)?,
             // Variance scaling 1e-5: near-zero logits, a near-uniform initial return distribution.
             head: Linear::variance_scaling_truncated_normal(hidden, nr_atoms, 1e-5, rng)?,
+            input,
         })
     }
 
     /// Logits, (batch, nr_atoms).
     pub fn logits(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
-        let input = Tensor::cat(&[obs, action], D::Minus1)?;
+        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
         Ok(self.head.forward(&self.torso.forward(&input)?)?)
     }
 
@@ -183,6 +191,10 @@ impl Critic {
     /// A copy whose weights are separate variables (the target critic).
     pub fn duplicate(&self) -> Result<Critic> {
         let vars = duplicate_vars(&self.vars())?;
-        Ok(Critic { torso: Torso::from_vars(&vars[..8]), head: Linear::from_vars(&vars[8..10]) })
+        Ok(Critic {
+            torso: Torso::from_vars(&vars[..8]),
+            head: Linear::from_vars(&vars[8..10]),
+            input: self.input.clone(),
+        })
     }
 }
