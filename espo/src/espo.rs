@@ -8,6 +8,7 @@ use anyhow::Result;
 use candle_core::Tensor;
 use envs::nn::batch;
 use envs::rollout_buffer::{explained_variance, Minibatch, RolloutBuffer};
+use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
 
 /// What one iteration's update logs, under RL-X's names: the last step's losses, KL, stopping statistic and
@@ -49,7 +50,7 @@ fn median(values: &mut [f64]) -> f64 {
 /// A new agent: RL-X's networks and Adam for this algorithm's hyperparameters.
 pub fn new_agent(
     hp: &Hyperparameters,
-    observations: (usize, Option<[usize; 3]>),
+    observations: (usize, Option<[usize; 3]>, &ObservationIndices),
     actions: (usize, bool),
     rng: &mut ChaCha8Rng,
 ) -> Result<Agent> {

@@ -123,7 +123,7 @@ fn make_agent(
 ) -> Result<(Agent, OnPolicyModel)> {
     let action_space = run::ActionSpace::of(spec, ALGORITHM)?;
     envs::require_vector_observations(spec, ALGORITHM)?;
-    let observations = (spec.observation_space.flat_dim(), None);
+    let observations = (spec.observation_space.flat_dim(), None, &spec.observation_indices);
     let agent = espo::new_agent(
         &config.hp,
         observations,

@@ -127,7 +127,7 @@ fn make_agent(
         Space::Image { channels, height, width } => Some([channels, height, width]),
         _ => None,
     };
-    let observations = (spec.observation_space.flat_dim(), image);
+    let observations = (spec.observation_space.flat_dim(), image, &spec.observation_indices);
     let agent = ppo::new_agent(
         &config.hp,
         observations,

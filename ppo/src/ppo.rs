@@ -8,6 +8,7 @@ use anyhow::Result;
 use candle_core::Tensor;
 use envs::nn::batch;
 use envs::rollout_buffer::{explained_variance, Minibatch, RolloutBuffer};
+use envs::ObservationIndices;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
@@ -43,7 +44,7 @@ pub fn ratio_diagnostics(ratios: &[f32], log_ratios: &[f32], clip_range: f32) ->
 /// A new agent: RL-X's networks and Adam for this algorithm's hyperparameters.
 pub fn new_agent(
     hp: &Hyperparameters,
-    observations: (usize, Option<[usize; 3]>),
+    observations: (usize, Option<[usize; 3]>, &ObservationIndices),
     actions: (usize, bool),
     rng: &mut ChaCha8Rng,
 ) -> Result<Agent> {

@@ -8,6 +8,7 @@
 
 use super::{batch, standard_normal, Activation, Adam, Linear, Mlp, Torso, HALF_LOG_TWO_PI};
 use crate::checkpoint::{numbered, Checkpointed};
+use crate::ObservationIndices;
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var, D};
 use rand::Rng;
@@ -311,6 +312,8 @@ pub struct StochasticPolicy {
     pub net: Torso,
     pub head: PolicyHead,
     pub action_dim: usize,
+    /// The observation values the policy takes (all by default).
+    pub input: super::InputColumns,
 }
 
 /// Log-probabilities and entropies of a batch of actions under the current policy, in the graph.
@@ -354,7 +357,7 @@ impl StochasticPolicy {
                 }
             }
         };
-        Ok(StochasticPolicy { net, head, action_dim })
+        Ok(StochasticPolicy { net, head, action_dim, input: super::InputColumns::default() })
     }
 
     pub fn is_discrete(&self) -> bool {
@@ -363,7 +366,7 @@ impl StochasticPolicy {
 
     /// The network's outputs (means or logits) outside the graph, as a flat row-major vector.
     pub fn outputs(&self, obs: &Tensor) -> candle_core::Result<Vec<f32>> {
-        self.net.apply(obs, true)?.flatten_all()?.to_vec1()
+        self.net.apply(&self.input.select(obs)?, true)?.flatten_all()?.to_vec1()
     }
 
     /// The current standard deviations (Gaussian), or an empty vector.
@@ -434,7 +437,7 @@ impl StochasticPolicy {
     /// log pi(a|s) and the entropy for stored `actions` (raw Gaussian samples, or one-hot rows of the
     /// chosen discrete actions), in the graph.
     pub fn evaluate(&self, obs: &Tensor, actions: &Tensor) -> candle_core::Result<Evaluation> {
-        let outputs = self.net.apply(obs, false)?;
+        let outputs = self.net.apply(&self.input.select(obs)?, false)?;
         match &self.head {
             PolicyHead::Gaussian { log_std } => {
                 let log_std = log_std.as_tensor();
@@ -494,6 +497,8 @@ fn argmax(values: &[f32]) -> usize {
 /// V(s): a network with one output, with its own torso.
 pub struct ValueCritic {
     pub net: Torso,
+    /// The observation values the critic takes (all by default).
+    pub input: super::InputColumns,
 }
 
 impl ValueCritic {
@@ -503,17 +508,21 @@ impl ValueCritic {
         hidden: usize,
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<ValueCritic> {
-        Ok(ValueCritic { net: Torso::orthogonal(obs_dim, image, hidden, 1, 1.0, rng)? })
+        Ok(ValueCritic {
+            net: Torso::orthogonal(obs_dim, image, hidden, 1, 1.0, rng)?,
+            input: super::InputColumns::default(),
+        })
     }
 
     /// Values in the graph, (batch,).
     pub fn forward(&self, obs: &Tensor) -> candle_core::Result<Tensor> {
-        self.net.apply(obs, false)?.squeeze(D::Minus1)
+        self.net.apply(&self.input.select(obs)?, false)?.squeeze(D::Minus1)
     }
 
     /// Values outside the graph, one per row of the flat `observations`.
     pub fn values(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
-        Ok(self.net.apply(&batch(observations, obs_dim)?, true)?.flatten_all()?.to_vec1()?)
+        let obs = self.input.select(&batch(observations, obs_dim)?)?;
+        Ok(self.net.apply(&obs, true)?.flatten_all()?.to_vec1()?)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -543,17 +552,30 @@ pub struct ActorCritic {
 
 impl ActorCritic {
     /// `discrete`: a categorical policy over `action_dim` actions, else a Gaussian (starting at `std_dev`).
-    /// `image`: (channels, height, width) of image observations, which get the Nature CNN.
+    /// `image`: (channels, height, width) of image observations, which get the Nature CNN. `indices`: the
+    /// values of flat observations the policy and the critic see (all by default).
     pub fn new(
-        (obs_dim, image): (usize, Option<[usize; 3]>),
+        (obs_dim, image, indices): (usize, Option<[usize; 3]>, &ObservationIndices),
         (action_dim, discrete): (usize, bool),
         (hidden, std_dev): (usize, f64),
         (learning_rate, max_grad_norm): (f64, f64),
         rng: &mut ChaCha8Rng,
-    ) -> candle_core::Result<ActorCritic> {
+    ) -> Result<ActorCritic> {
+        if image.is_some() && indices.any() {
+            anyhow::bail!(
+                "observation indices select values of flat observations; this env's are images"
+            );
+        }
+        let policy_input = (indices.policy_dim(obs_dim), image);
         let policy =
-            StochasticPolicy::new((obs_dim, image), (action_dim, discrete), hidden, std_dev, rng)?;
-        let critic = ValueCritic::new(obs_dim, image, hidden, rng)?;
+            StochasticPolicy::new(policy_input, (action_dim, discrete), hidden, std_dev, rng)?;
+        let policy = StochasticPolicy {
+            input: super::InputColumns::new(indices.policy.as_deref())?,
+            ..policy
+        };
+        let critic = ValueCritic::new(indices.critic_dim(obs_dim), image, hidden, rng)?;
+        let critic =
+            ValueCritic { input: super::InputColumns::new(indices.critic.as_deref())?, ..critic };
         Ok(ActorCritic {
             policy_optimizer: Adam::new(policy.vars(), learning_rate)
                 .with_max_grad_norm(max_grad_norm),

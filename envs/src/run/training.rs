@@ -108,15 +108,18 @@ impl Training {
             if other.observation_space != spec.observation_space
                 || other.action_space != spec.action_space
                 || other.info_names != spec.info_names
+                || other.observation_indices != spec.observation_indices
             {
                 bail!(
-                    "the evaluation copy serves another env than the training copies: {} observations, {} actions, extra values {:?} against {}, {}, {:?}",
+                    "the evaluation copy serves another env than the training copies: {} observations, {} actions, extra values {:?}, {:?} against {}, {}, {:?}, {:?}",
                     other.observation_space.flat_dim(),
                     other.action_space.flat_dim(),
                     other.info_names,
+                    other.observation_indices,
                     spec.observation_space.flat_dim(),
                     spec.action_space.flat_dim(),
-                    spec.info_names
+                    spec.info_names,
+                    spec.observation_indices
                 );
             }
         }
