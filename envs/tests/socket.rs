@@ -587,3 +587,48 @@ fn copies_must_agree_on_their_extra_value_names() {
     );
     client.join().unwrap();
 }
+
+/// RL-X's asymmetric actor-critic over the socket: a handshake may give `policyObservationIndices` and
+/// `criticObservationIndices`, which the env's spec then carries; lists that point past the observation or
+/// are empty are refused with the list named.
+#[test]
+fn observation_indices_come_with_the_handshake_and_are_checked() {
+    let (listener, port) = free_listener();
+    let client = thread::spawn(move || {
+        let mut stream = connect(port);
+        stream
+            .write_all(br#"{"actionCount": 1, "observationCount": 3, "policyObservationIndices": [0, 1], "criticObservationIndices": [2, 0, 1]}"#)
+            .unwrap();
+        thread::sleep(Duration::from_millis(200));
+    });
+    let env = SocketEnv::accept(listener, port, &options(false, 5000)).unwrap();
+    let indices = &env.spec().observation_indices;
+    assert_eq!(indices.policy.as_deref(), Some(&[0, 1][..]));
+    assert_eq!(indices.critic.as_deref(), Some(&[2, 0, 1][..]));
+    client.join().unwrap();
+
+    for (handshake, expected) in [
+        (
+            &br#"{"actionCount": 1, "observationCount": 3, "policyObservationIndices": [0, 3]}"#[..],
+            "policy_observation_indices has 3, but observations have 3 values",
+        ),
+        (
+            &br#"{"actionCount": 1, "observationCount": 3, "criticObservationIndices": []}"#[..],
+            "critic_observation_indices is empty",
+        ),
+        (
+            &br#"{"actionCount": 1, "observationCount": 3, "policyObservationIndices": [-1]}"#[..],
+            "`policyObservationIndices` must be an array of non-negative integers",
+        ),
+    ] {
+        let (listener, port) = free_listener();
+        let client = thread::spawn(move || {
+            let mut stream = connect(port);
+            stream.write_all(handshake).unwrap();
+            thread::sleep(Duration::from_millis(200));
+        });
+        let error = error_text(SocketEnv::accept(listener, port, &options(false, 5000)));
+        assert!(error.contains(expected), "{error}");
+        client.join().unwrap();
+    }
+}

@@ -297,3 +297,138 @@ fn an_evaluation_copy_that_serves_another_env_is_refused() {
         std::env::temp_dir().join(format!("rlx-socket-eval-{}", std::process::id())),
     );
 }
+
+/// Serves 3-value observations `[sin t, cos t, critic_only(t)]` in 20-step episodes, reward 0, to the
+/// trainer on `port` with `handshake_extra` in the handshake, until it hangs up; returns every action it
+/// received, as sent.
+fn indexed_client(
+    port: u16,
+    handshake_extra: &'static str,
+    critic_only: fn(usize) -> f32,
+) -> std::thread::JoinHandle<Vec<String>> {
+    use std::io::{BufRead, BufReader, Write};
+    std::thread::spawn(move || {
+        let mut stream = connect_when_listening(port);
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        let observation = |t: usize| {
+            let x = t as f32 * 0.3;
+            format!("[{}, {}, {}]", x.sin(), x.cos(), critic_only(t))
+        };
+        let handshake = format!(r#"{{"actionCount": 1, "observationCount": 3{handshake_extra}}}"#);
+        stream.write_all(handshake.as_bytes()).unwrap();
+        stream.write_all(format!(r#"{{"observation": {}}}"#, observation(0)).as_bytes()).unwrap();
+        let (mut actions, mut action) = (Vec::new(), Vec::new());
+        for t in 1.. {
+            action.clear();
+            if reader.read_until(b'}', &mut action).unwrap_or(0) == 0 {
+                return actions;
+            }
+            actions.push(String::from_utf8_lossy(&action).trim().to_string());
+            let truncated = t % 20 == 0;
+            let reply = format!(
+                r#"{{"observation": {}, "reward": 0.0, "terminated": false, "truncated": {truncated}}}"#,
+                observation(t % 20)
+            );
+            if stream.write_all(reply.as_bytes()).is_err() {
+                return actions;
+            }
+            if truncated
+                && stream
+                    .write_all(format!(r#"{{"observation": {}}}"#, observation(0)).as_bytes())
+                    .is_err()
+            {
+                return actions;
+            }
+        }
+        actions
+    })
+}
+
+/// RL-X's asymmetric actor-critic end to end, for all eight algorithms: trained over the socket with
+/// `policyObservationIndices: [0, 1]` (the critics see all three values), the saved model's test-mode
+/// actions do not change when the third value does. Trained without the indices, SAC's do: the check can
+/// fail.
+#[test]
+fn the_policy_ignores_a_critic_only_input_over_the_socket() {
+    let short: &[(&str, &[&str])] = &[
+        ("sac", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("tqc", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("redq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("droq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("aqe", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("mpo", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("ppo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
+        ("espo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
+    ];
+    let policy_only = r#", "policyObservationIndices": [0, 1]"#;
+    let run = |package: &str,
+               flags: &[&str],
+               handshake_extra: &'static str|
+     -> (Vec<String>, Vec<String>) {
+        let runs = std::env::temp_dir().join(format!(
+            "rlx-socket-indices-{package}-{}-{}",
+            handshake_extra.len(),
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&runs);
+        let port = free_port();
+        let common = [
+            "--env",
+            "socket",
+            "--ip",
+            "127.0.0.1",
+            "--port",
+            &port.to_string(),
+            "--nr-hidden-units",
+            "8",
+        ];
+        let trainer = Command::new(binary(package, package))
+            .args(common)
+            .args(flags)
+            .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let client = indexed_client(port, handshake_extra, |t| t as f32);
+        let output = wait_or_kill(trainer, Duration::from_secs(120));
+        assert!(output.status.success(), "{package}: {}", String::from_utf8_lossy(&output.stderr));
+        client.join().unwrap();
+        let model = runs.join("placeholder/placeholder/run/models/latest");
+        let test = |critic_only: fn(usize) -> f32| -> Vec<String> {
+            let port = free_port();
+            let tester = Command::new(binary(package, package))
+                .args(["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()])
+                .args([
+                    "--mode",
+                    "test",
+                    "--nr-test-episodes",
+                    "2",
+                    "--load-model",
+                    model.to_str().unwrap(),
+                ])
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap();
+            let client = indexed_client(port, handshake_extra, critic_only);
+            let output = wait_or_kill(tester, Duration::from_secs(60));
+            assert!(
+                output.status.success(),
+                "{package} test: {}",
+                String::from_utf8_lossy(&output.stderr)
+            );
+            client.join().unwrap()
+        };
+        let outcome = (test(|_| 0.0), test(|t| 50.0 * (t as f32).sin()));
+        let _ = std::fs::remove_dir_all(&runs);
+        outcome
+    };
+    for (package, flags) in short {
+        let (calm, varied) = run(package, flags, policy_only);
+        assert_eq!(calm.len(), 40, "{package}: two 20-step test episodes");
+        assert_eq!(calm, varied, "{package}: the policy's actions follow values 0 and 1 only");
+    }
+    let (calm, varied) = run("sac", short[0].1, "");
+    assert_ne!(calm, varied, "without indices the policy sees the third value");
+}
