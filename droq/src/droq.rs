@@ -204,9 +204,13 @@ mod tests {
         let obs = batch(&[0.3, -0.1, 0.5, 0.2, 0.0, -0.4], 3).unwrap();
         let actions = batch(&[0.1, -0.2], 1).unwrap();
         for (rate, stochastic) in [(0.0, false), (0.2, true)] {
-            let critics =
-                CriticEnsemble::new(2, (3, 1, 16), rate, &mut ChaCha8Rng::seed_from_u64(9))
-                    .unwrap();
+            let critics = CriticEnsemble::new(
+                2,
+                (3, InputColumns::default(), 1, 16),
+                rate,
+                &mut ChaCha8Rng::seed_from_u64(9),
+            )
+            .unwrap();
             let q = |rng: &mut ChaCha8Rng| -> Vec<f32> {
                 critics
                     .forward(&obs, &actions, rng)
@@ -219,8 +223,13 @@ mod tests {
             let (first, second) = (q(&mut rng), q(&mut rng));
             assert_eq!(first != second, stochastic, "rate {rate}: {first:?} {second:?}");
         }
-        let critics =
-            CriticEnsemble::new(1, (3, 1, 16), 0.0, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+        let critics = CriticEnsemble::new(
+            1,
+            (3, InputColumns::default(), 1, 16),
+            0.0,
+            &mut ChaCha8Rng::seed_from_u64(9),
+        )
+        .unwrap();
         let exact = critics
             .forward(&obs, &actions, &mut rng)
             .unwrap()
@@ -228,8 +237,13 @@ mod tests {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
-        let noisy =
-            CriticEnsemble::new(1, (3, 1, 16), 0.05, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+        let noisy = CriticEnsemble::new(
+            1,
+            (3, InputColumns::default(), 1, 16),
+            0.05,
+            &mut ChaCha8Rng::seed_from_u64(9),
+        )
+        .unwrap();
         let passes = 400;
         let mean: f32 = (0..passes)
             .map(|_| {

@@ -55,7 +55,7 @@ pub fn new_agent(
     rng: &mut ChaCha8Rng,
 ) -> Result<Agent> {
     let networks = (hp.nr_hidden_units as usize, hp.std_dev);
-    Ok(Agent::new(observations, actions, networks, (hp.learning_rate, hp.max_grad_norm), rng)?)
+    Agent::new(observations, actions, networks, (hp.learning_rate, hp.max_grad_norm), rng)
 }
 
 /// Up to `max_epochs` gradient steps, each on a fresh minibatch drawn without replacement from the

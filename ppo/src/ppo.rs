@@ -49,7 +49,7 @@ pub fn new_agent(
     rng: &mut ChaCha8Rng,
 ) -> Result<Agent> {
     let networks = (hp.nr_hidden_units as usize, hp.std_dev);
-    Ok(Agent::new(observations, actions, networks, (hp.learning_rate, hp.max_grad_norm), rng)?)
+    Agent::new(observations, actions, networks, (hp.learning_rate, hp.max_grad_norm), rng)
 }
 
 /// `nr_epochs` passes over the rollout in shuffled minibatches; each minibatch takes one clipped
