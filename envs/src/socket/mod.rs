@@ -622,6 +622,8 @@ fn parse_handshake(value: &Value, max_values: usize) -> Result<Handshake> {
             bail!("binaryVersion {v} is not supported; this server speaks version {BINARY_VERSION}")
         }
     };
+    // Actions before observations: a handshake over both limits is refused naming `actionCount`.
+    let action_count = count("actionCount")?;
     let observation_count = count("observationCount")?;
     let indices = |key: &str| -> Result<Option<Vec<usize>>> {
         match value.get(key) {
@@ -637,7 +639,7 @@ fn parse_handshake(value: &Value, max_values: usize) -> Result<Handshake> {
     };
     observation_indices.check(observation_count)?;
     Ok(Handshake {
-        action_count: count("actionCount")?,
+        action_count,
         observation_count,
         extra_value_names,
         observation_indices,
