@@ -57,13 +57,12 @@ impl Agent {
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
         let policy = Policy::new(
-            indices.policy_dim(obs_dim),
+            InputColumns::policy(obs_dim, indices)?,
             action_dim,
             hidden,
             (hp.log_std_min, hp.log_std_max),
             rng,
-        )?
-        .with_input(InputColumns::new(indices.policy.as_deref())?);
+        )?;
         let (nets, heads) = (hp.ensemble_size as usize, hp.nr_heads_per_net as usize);
         let pooled = nets * heads;
         if hp.nr_dropped_q_values as usize >= pooled {

@@ -151,11 +151,9 @@ impl Agent {
             anyhow::bail!("--v-min ({}) must be below --v-max ({})", hp.v_min, hp.v_max);
         }
         let scales = (hp.policy_init_scale, hp.policy_min_scale);
-        let policy_input =
-            (indices.policy_dim(obs_dim), InputColumns::new(indices.policy.as_deref())?);
+        let policy_input = InputColumns::policy(obs_dim, indices)?;
         let policy = Policy::new(policy_input, action_dim, hidden, scales, rng, &device)?;
-        let critic_input =
-            (indices.critic_dim(obs_dim), InputColumns::new(indices.critic.as_deref())?);
+        let critic_input = InputColumns::critic(obs_dim, indices)?;
         let atoms = (hidden, hp.nr_atoms as usize);
         let critic = Critic::new(critic_input, action_dim, atoms, rng, &device)?;
         let constant = |value: f64, n: usize| -> Result<Var> {

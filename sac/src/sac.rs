@@ -89,18 +89,14 @@ impl Agent {
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
-        let policy_input = InputColumns::new(indices.policy.as_deref())?;
         let policy = Policy::new(
-            indices.policy_dim(obs_dim),
+            InputColumns::policy(obs_dim, indices)?,
             action_dim,
             hidden,
             (hp.log_std_min, hp.log_std_max),
             rng,
-        )?
-        .with_input(policy_input);
-        let critic_input = || -> Result<(usize, InputColumns)> {
-            Ok((indices.critic_dim(obs_dim), InputColumns::new(indices.critic.as_deref())?))
-        };
+        )?;
+        let critic_input = || InputColumns::critic(obs_dim, indices);
         let critics = [
             Critic::new(critic_input()?, action_dim, hidden, rng)?,
             Critic::new(critic_input()?, action_dim, hidden, rng)?,

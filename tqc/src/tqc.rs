@@ -79,13 +79,12 @@ impl Agent {
     ) -> Result<Agent> {
         let hidden = hp.nr_hidden_units as usize;
         let policy = Policy::new(
-            indices.policy_dim(obs_dim),
+            InputColumns::policy(obs_dim, indices)?,
             action_dim,
             hidden,
             (hp.log_std_min, hp.log_std_max),
             rng,
-        )?
-        .with_input(InputColumns::new(indices.policy.as_deref())?);
+        )?;
         let (nets, atoms) = (hp.ensemble_size as usize, hp.nr_atoms_per_net as usize);
         let dropped = nets * hp.nr_dropped_atoms_per_net as usize;
         if dropped >= nets * atoms {

@@ -1,5 +1,6 @@
 //! [`InputColumns`]: the observation values one network takes ([`crate::ObservationIndices`]).
 
+use crate::ObservationIndices;
 use candle_core::{Device, Result, Tensor};
 
 /// The columns of a (batch, obs_dim) observation batch a network takes, selected before its first layer
@@ -16,6 +17,16 @@ impl InputColumns {
             }
             None => None,
         }))
+    }
+
+    /// A policy's input for `obs_dim`-value observations: its width and columns (`indices.policy`).
+    pub fn policy(obs_dim: usize, indices: &ObservationIndices) -> Result<(usize, InputColumns)> {
+        Ok((indices.policy_dim(obs_dim), InputColumns::new(indices.policy.as_deref())?))
+    }
+
+    /// A critic's input for `obs_dim`-value observations: its width and columns (`indices.critic`).
+    pub fn critic(obs_dim: usize, indices: &ObservationIndices) -> Result<(usize, InputColumns)> {
+        Ok((indices.critic_dim(obs_dim), InputColumns::new(indices.critic.as_deref())?))
     }
 
     /// The selected columns of `obs` (rows x obs_dim).

@@ -37,9 +37,9 @@ pub struct SquashedSample {
 
 impl SquashedGaussianPolicy {
     /// Two hidden layers of `hidden` units, PyTorch's default init (trunk, then the mean and log-std heads),
-    /// on `obs_dim` inputs (with [`SquashedGaussianPolicy::with_input`], the selected columns' count).
+    /// on the `obs_dim` observation values `input` selects (see [`super::InputColumns::policy`]).
     pub fn new(
-        obs_dim: usize,
+        (obs_dim, input): (usize, super::InputColumns),
         action_dim: usize,
         hidden: usize,
         (log_std_min, log_std_max): (f64, f64),
@@ -57,14 +57,8 @@ impl SquashedGaussianPolicy {
             log_std_min,
             log_std_max,
             action_dim,
-            input: super::InputColumns::default(),
+            input,
         })
-    }
-
-    /// The policy sees only these columns of each observation (RL-X's `policy_observation_indices`).
-    pub fn with_input(mut self, input: super::InputColumns) -> SquashedGaussianPolicy {
-        self.input = input;
-        self
     }
 
     /// Mean and clipped log standard deviation of the Gaussian before the squash.
@@ -686,7 +680,9 @@ mod tests {
     #[test]
     fn squashed_gaussian_log_prob_by_hand() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let policy = SquashedGaussianPolicy::new(3, 2, 8, (-20.0, 2.0), &mut rng).unwrap();
+        let policy =
+            SquashedGaussianPolicy::new((3, Default::default()), 2, 8, (-20.0, 2.0), &mut rng)
+                .unwrap();
         let obs = batch(&[0.5, -0.1, 0.2], 3).unwrap();
         let (mean, log_std) = policy.gaussian(&obs).unwrap();
         let (mean, log_std): (Vec<f32>, Vec<f32>) = (
