@@ -5,9 +5,7 @@
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var, D};
-use envs::nn::{
-    Activation, DropoutLayerNorm, EnsembleLinear, InputColumns, Linear, Mlp, PARALLEL_MIN_UNITS,
-};
+use envs::nn::{Activation, DropoutLayerNorm, EnsembleLinear, InputColumns, Linear, Mlp};
 use rand_chacha::ChaCha8Rng;
 
 pub use envs::nn::SquashedGaussianPolicy as Policy;
@@ -77,7 +75,7 @@ impl CriticEnsemble {
             layers,
             norms,
             dropout_rate,
-            parallel: hidden >= PARALLEL_MIN_UNITS,
+            parallel: envs::nn::splits_members(hidden),
             input,
         })
     }

@@ -2,15 +2,11 @@
 //! Actor-Critic Algorithms and Applications", with the learned temperature of its section 5).
 
 use crate::config::Hyperparameters;
-use crate::networks::{Critic, Policy};
+use crate::networks::{Critics, Policy};
 use anyhow::Result;
-use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use envs::checkpoint::{numbered, Checkpointed};
-use envs::nn::{
-    batch, on_two_threads, polyak_update, sac_metrics, Adam, InputColumns, Temperature,
-    PARALLEL_MIN_UNITS,
-};
+use envs::nn::{batch, polyak_update, sac_metrics, Adam, InputColumns, Temperature};
 use envs::replay_buffer::Batch;
 use envs::ObservationIndices;
 use rand_chacha::ChaCha8Rng;
@@ -20,8 +16,8 @@ pub type Metrics = [(&'static str, f64); 9];
 
 pub struct Agent {
     pub policy: Policy,
-    pub critics: [Critic; 2],
-    pub target_critics: [Critic; 2],
+    pub critics: Critics,
+    pub target_critics: Critics,
     pub temperature: Temperature,
     pub policy_optimizer: Adam,
     pub critic_optimizer: Adam,
@@ -29,7 +25,6 @@ pub struct Agent {
     tau: f64,
     obs_dim: usize,
     action_dim: usize,
-    hidden_units: usize,
 }
 
 /// Soft Bellman target: y = r + gamma (1 - terminated) (min_j Q'_j(s', a') - alpha log pi(a'|s')), with a'
@@ -45,10 +40,11 @@ pub fn soft_target(
     Ok((rewards + (not_terminated * soft_next_value)?.affine(gamma, 0.0)?)?.detach())
 }
 
-/// One critic's share of the critic loss: 0.5 mean (Q(s, a) - y)^2 (the two halves add up to the mean of
-/// both critics' squared errors, SB3's and RL-X's loss).
+/// The critic loss over both critics' Q values: the sum over critics of 0.5 mean (Q_j(s, a) - y)^2, i.e. the
+/// mean of both critics' squared errors (SB3's and RL-X's loss); `q` is (critics, batch) or (batch,).
 pub fn critic_loss(q: &Tensor, target_q: &Tensor) -> Result<Tensor> {
-    Ok((q.sub(target_q)?.sqr()?.mean_all()? * 0.5)?)
+    let critics = if q.rank() == 2 { q.dim(0)? } else { 1 } as f64;
+    Ok((q.broadcast_sub(target_q)?.sqr()?.mean_all()? * (0.5 * critics))?)
 }
 
 /// The policy loss E[alpha log pi(a|s) - min_j Q_j(s, a)] for reparameterised actions a.
@@ -56,16 +52,13 @@ pub fn policy_loss(log_prob: &Tensor, q_pi: &Tensor, alpha: f64) -> Result<Tenso
     Ok(((log_prob * alpha)? - q_pi)?.mean_all()?)
 }
 
-/// Checkpoint names: `policy.i`, `critic0.i`, `target0.i`, `critic1.i`, `target1.i`, `log_alpha`.
+/// Checkpoint names: `policy.i`, `critics.0`, `targets.0` (both critics' weights, one row each),
+/// `log_alpha`.
 impl Checkpointed for Agent {
     fn variables(&self) -> Vec<(String, Var)> {
         let mut vars = numbered("policy", self.policy.vars());
-        for (i, critic) in self.critics.iter().enumerate() {
-            vars.extend(numbered(&format!("critic{i}"), critic.vars()));
-        }
-        for (i, target) in self.target_critics.iter().enumerate() {
-            vars.extend(numbered(&format!("target{i}"), target.vars()));
-        }
+        vars.extend(numbered("critics", self.critics.vars()));
+        vars.extend(numbered("targets", self.target_critics.vars()));
         vars.push(("log_alpha".into(), self.temperature.log_alpha.clone()));
         vars
     }
@@ -96,13 +89,10 @@ impl Agent {
             (hp.log_std_min, hp.log_std_max),
             rng,
         )?;
-        let critic_input = || InputColumns::critic(obs_dim, indices);
-        let critics = [
-            Critic::new(critic_input()?, action_dim, hidden, rng)?,
-            Critic::new(critic_input()?, action_dim, hidden, rng)?,
-        ];
-        let target_critics = [critics[0].duplicate()?, critics[1].duplicate()?];
-        let critic_vars = critics.iter().flat_map(Critic::vars).collect();
+        let critics =
+            Critics::new(InputColumns::critic(obs_dim, indices)?, action_dim, hidden, rng)?;
+        let target_critics = critics.duplicate()?;
+        let critic_vars = critics.vars();
         Ok(Agent {
             policy_optimizer: Adam::new(policy.vars(), hp.learning_rate),
             critic_optimizer: Adam::new(critic_vars, hp.learning_rate),
@@ -114,7 +104,6 @@ impl Agent {
             tau: hp.tau,
             obs_dim,
             action_dim,
-            hidden_units: hidden,
         })
     }
 
@@ -147,9 +136,7 @@ impl Agent {
 
         let next = self.policy.sample_fresh(&next_obs, rng)?;
         let next_action = next.action.detach();
-        let next_q = self.target_critics[0]
-            .q(&next_obs, &next_action, false)?
-            .minimum(&self.target_critics[1].q(&next_obs, &next_action, false)?)?;
+        let next_q = self.target_critics.min_q(&next_obs, &next_action, false)?;
         let target_q = soft_target(
             &rewards,
             &not_terminated,
@@ -158,35 +145,18 @@ impl Agent {
             self.gamma,
         )?;
 
-        // The two critics share no weights, so for wide ones the second's gradient is computed on the
-        // second core meanwhile.
-        let half = |critic: &Critic| -> Result<(Tensor, GradStore)> {
-            let loss = critic_loss(&critic.q(&obs, &actions, false)?, &target_q)?;
-            let grads = loss.backward()?;
-            Ok((loss, grads))
-        };
-        let (first, second) = match self.hidden_units >= PARALLEL_MIN_UNITS {
-            true => on_two_threads(|| half(&self.critics[0]), || half(&self.critics[1])),
-            false => (half(&self.critics[0]), half(&self.critics[1])),
-        };
-        let ((loss1, grads1), (loss2, grads2)) = (first?, second?);
-        let q_loss = (loss1 + loss2)?;
-        let critic_grad_norm = self.critic_optimizer.step(&[grads1, grads2])?;
+        // Both critics in one op; the loss is the sum of each critic's 0.5 mean squared error.
+        let q_loss = critic_loss(&self.critics.q(&obs, &actions, false)?, &target_q)?;
+        let critic_grad_norm = self.critic_optimizer.minimize(&q_loss)?;
 
         // The critics' weights are frozen here: the gradient flows through them into the policy only.
         let sample = self.policy.sample_fresh(&obs, rng)?;
-        let q_pi = self.critics[0].q(&obs, &sample.action, true)?.minimum(&self.critics[1].q(
-            &obs,
-            &sample.action,
-            true,
-        )?)?;
+        let q_pi = self.critics.min_q(&obs, &sample.action, true)?;
         let policy_loss = policy_loss(&sample.log_prob, &q_pi, alpha)?;
         let policy_grad_norm = self.policy_optimizer.minimize(&policy_loss)?;
 
         let entropy = self.temperature.update(&sample.log_prob)?;
-        for (target, critic) in self.target_critics.iter().zip(&self.critics) {
-            polyak_update(&target.vars(), &critic.vars(), self.tau)?;
-        }
+        polyak_update(&self.target_critics.vars(), &self.critics.vars(), self.tau)?;
         let critic = (q_loss.to_scalar::<f32>()? as f64, critic_grad_norm);
         let policy_q = f64::from(q_pi.mean_all()?.to_scalar::<f32>()?);
         let policy = (policy_loss.to_scalar::<f32>()? as f64, policy_q, policy_grad_norm);
@@ -219,14 +189,10 @@ mod tests {
         let q = |obs: &[f32]| {
             let obs = batch(obs, 3).unwrap();
             let action = Tensor::new(&[[0.2f32, -0.1]], &Device::Cpu).unwrap();
-            agent.critics[0].q(&obs, &action, false).unwrap().to_vec1::<f32>().unwrap()[0]
+            agent.critics.q(&obs, &action, false).unwrap().to_vec2::<f32>().unwrap()[0][0]
         };
         assert_ne!(q(&seen), q(&changed), "the critic sees value 2");
-        assert_eq!(
-            agent.policy.trunk.layers[0].weight.dims()[0],
-            2,
-            "the policy's first layer takes 2"
-        );
+        assert_eq!(agent.policy.net.sizes()[0], 2, "the policy's first layer takes 2");
     }
 
     fn tensor(values: &[f32]) -> Tensor {
@@ -257,5 +223,12 @@ mod tests {
         let loss = policy_loss(&tensor(&[-1.0, 2.0]), &tensor(&[4.0, 1.0]), 0.2).unwrap();
         // ((-0.2 - 4) + (0.4 - 1)) / 2 = -2.4
         assert!((loss.to_scalar::<f32>().unwrap() + 2.4).abs() < 1e-6);
+        // Both critics at once: 0.5 mean of each critic's squared errors, summed over the two.
+        let q = Tensor::new(&[[1.0f32, 3.0], [2.0, 2.0]], &Device::Cpu).unwrap();
+        let loss = critic_loss(&q, &tensor(&[2.0, 0.0])).unwrap().to_scalar::<f32>().unwrap();
+        assert!(
+            (loss - (0.5 * (1.0 + 9.0) / 2.0 + 0.5 * (0.0 + 4.0) / 2.0)).abs() < 1e-6,
+            "{loss}"
+        );
     }
 }

@@ -17,7 +17,7 @@ mod linear;
 
 pub use linear::EnsembleLinear;
 
-use crate::nn::{f32_slice, matmul, with_f32, Mlp, PARALLEL_MIN_UNITS};
+use crate::nn::{f32_slice, matmul, with_f32, Mlp};
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Mutex;
@@ -333,11 +333,29 @@ impl Ensemble {
                 .collect::<candle_core::Result<Vec<_>>>()?;
             rows.push(Tensor::cat(&parts, 0)?);
         }
+        Ensemble::from_members(sizes, &rows)
+    }
+
+    /// An ensemble of the given members, each a flat row of its layers `[W1 (in x h1), b1, W2, b2, ...]`
+    /// with W stored (in, out).
+    pub fn from_members(sizes: &[usize], rows: &[Tensor]) -> candle_core::Result<Ensemble> {
+        let row = EnsembleMlp::per_member(sizes);
+        if let Some(bad) = rows.iter().find(|r| r.dims() != [row]) {
+            candle_core::bail!(
+                "ensemble: a member of {:?} values for layers {sizes:?} ({row})",
+                bad.dims()
+            );
+        }
         Ok(Ensemble {
-            params: Var::from_tensor(&Tensor::stack(&rows, 0)?)?,
+            params: Var::from_tensor(&Tensor::stack(rows, 0)?)?,
             sizes: sizes.to_vec(),
-            parallel: sizes[1] >= PARALLEL_MIN_UNITS,
+            parallel: crate::nn::splits_members(sizes[1]),
         })
+    }
+
+    /// Each member's layer widths, inputs first.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
     }
 
     pub fn members(&self) -> usize {

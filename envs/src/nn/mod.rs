@@ -50,9 +50,16 @@ use std::sync::OnceLock;
 /// log(2 pi) / 2, the constant of every Gaussian log-density.
 pub const HALF_LOG_TWO_PI: f64 = 0.918_938_533_204_672_7;
 
-/// Layers at least this wide split their work over two threads (critic ensembles, SAC's two critics).
-/// Measured: below it, handing work to a thread costs more than it saves (BENCHMARKS.md).
-pub const PARALLEL_MIN_UNITS: usize = 128;
+/// Layers at least this wide split their work over two threads (critic ensembles, SAC's two critics) when
+/// the update has two (see [`splits_members`]). Measured: 64-unit critics gain from it once the second
+/// thread is a pool's rather than a new one per op (BENCHMARKS.md).
+pub const PARALLEL_MIN_UNITS: usize = 64;
+
+/// Whether an ensemble of `hidden`-unit members computes its halves on two threads: wide enough, and the
+/// update has at least two threads (`--threads 1` keeps it on one core).
+pub fn splits_members(hidden: usize) -> bool {
+    hidden >= PARALLEL_MIN_UNITS && MATMUL_THREADS.load(Ordering::Relaxed) >= 2
+}
 
 /// Matmuls of at least this many multiply-adds split over the matmul threads (see [`set_matmul_threads`]):
 /// a layer of 256 units on a batch of 256 (16.8M) does, one of 64 (1M) does not.
@@ -76,16 +83,35 @@ pub fn set_matmul_threads(threads: usize) {
 }
 
 /// Runs `here` on this thread and `there` on a second one and returns both results. Matmuls inside either
-/// are not split further (the two threads already use two cores).
+/// are not split further (the two threads already use two cores). The second thread is a pool's, started
+/// once: spawning one per call cost more than half the work of a 64-unit layer.
 pub fn on_two_threads<A: Send, B: Send>(
     here: impl FnOnce() -> A + Send,
     there: impl FnOnce() -> B + Send,
 ) -> (A, B) {
-    std::thread::scope(|scope| {
-        let there = scope.spawn(|| in_two_way_split(there));
-        let mine = in_two_way_split(here);
-        (mine, there.join().expect("the second thread of a two-way split panicked"))
-    })
+    static SECOND_THREAD: OnceLock<Option<rayon::ThreadPool>> = OnceLock::new();
+    let pool = SECOND_THREAD
+        .get_or_init(|| rayon::ThreadPoolBuilder::new().num_threads(1).build().ok())
+        .as_ref();
+    match pool {
+        Some(pool) => {
+            let (sender, receiver) = std::sync::mpsc::sync_channel(1);
+            pool.in_place_scope(|scope| {
+                scope.spawn(move |_| {
+                    let _ = sender.send(in_two_way_split(there));
+                });
+                let mine = in_two_way_split(here);
+                let theirs =
+                    receiver.recv().expect("the second thread of a two-way split panicked");
+                (mine, theirs)
+            })
+        }
+        None => std::thread::scope(|scope| {
+            let there = scope.spawn(|| in_two_way_split(there));
+            let mine = in_two_way_split(here);
+            (mine, there.join().expect("the second thread of a two-way split panicked"))
+        }),
+    }
 }
 
 /// Runs `f` with this thread marked as one of a two-way split.

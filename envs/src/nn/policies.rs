@@ -6,7 +6,9 @@
 //!   Gaussian with a state-independent log standard deviation or a categorical policy, each with its own
 //!   network (RL-X's PPO shares nothing between the two).
 
-use super::{batch, standard_normal, Activation, Adam, Linear, Mlp, Torso, HALF_LOG_TWO_PI};
+use super::{
+    batch, standard_normal, Activation, Adam, Ensemble, Linear, Mlp, Torso, HALF_LOG_TWO_PI,
+};
 use crate::checkpoint::{numbered, Checkpointed};
 use crate::ObservationIndices;
 use anyhow::Result;
@@ -16,10 +18,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 /// SAC's policy: a ReLU trunk, then a mean head and a log-std head; actions are tanh(mean + std noise).
+/// The whole network is one op ([`Ensemble`] of one member): the trunk's two hidden layers, then one output
+/// layer whose first `action_dim` columns are the mean head and the rest the log-std head (two heads on the
+/// same features are one layer of twice the width).
 pub struct SquashedGaussianPolicy {
-    pub trunk: Mlp,
-    pub mean: Linear,
-    pub log_std: Linear,
+    pub net: Ensemble,
     pub log_std_min: f64,
     pub log_std_max: f64,
     action_dim: usize,
@@ -50,10 +53,21 @@ impl SquashedGaussianPolicy {
                 "--log-std-min ({log_std_min}) must be below --log-std-max ({log_std_max})"
             );
         }
+        // PyTorch's default init of the trunk, then the mean head, then the log-std head (SB3's order).
+        let trunk = Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, rng)?;
+        let mean = Linear::pytorch_default(hidden, action_dim, rng)?;
+        let log_std = Linear::pytorch_default(hidden, action_dim, rng)?;
+        let mut parts = Vec::new();
+        for layer in &trunk.layers {
+            parts.extend([layer.weight.flatten_all()?, layer.bias.flatten_all()?]);
+        }
+        // Weights are (in, out): the heads side by side are (hidden, 2 action_dim).
+        let heads = Tensor::cat(&[mean.weight.as_tensor(), log_std.weight.as_tensor()], 1)?;
+        let head_biases = Tensor::cat(&[mean.bias.as_tensor(), log_std.bias.as_tensor()], 0)?;
+        parts.extend([heads.flatten_all()?, head_biases]);
+        let sizes = [obs_dim, hidden, hidden, 2 * action_dim];
         Ok(SquashedGaussianPolicy {
-            trunk: Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, rng)?,
-            mean: Linear::pytorch_default(hidden, action_dim, rng)?,
-            log_std: Linear::pytorch_default(hidden, action_dim, rng)?,
+            net: Ensemble::from_members(&sizes, &[Tensor::cat(&parts, 0)?])?,
             log_std_min,
             log_std_max,
             action_dim,
@@ -63,10 +77,10 @@ impl SquashedGaussianPolicy {
 
     /// Mean and clipped log standard deviation of the Gaussian before the squash.
     fn gaussian(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let h = self.trunk.forward(&self.input.select(obs)?)?.relu()?;
-        let mean = self.mean.forward(&h)?;
-        let log_std = self.log_std.forward(&h)?.clamp(self.log_std_min, self.log_std_max)?;
-        Ok((mean, log_std))
+        let out = self.net.forward(&self.input.select(obs)?)?.squeeze(0)?;
+        let mean = out.narrow(D::Minus1, 0, self.action_dim)?;
+        let log_std = out.narrow(D::Minus1, self.action_dim, self.action_dim)?;
+        Ok((mean, log_std.clamp(self.log_std_min, self.log_std_max)?))
     }
 
     /// Standard normal noise for `rows` reparameterised samples, from the run's seeded generator.
@@ -116,10 +130,7 @@ impl SquashedGaussianPolicy {
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        let mut vars = self.trunk.vars();
-        vars.extend(self.mean.vars());
-        vars.extend(self.log_std.vars());
-        vars
+        self.net.vars()
     }
 }
 
@@ -634,6 +645,52 @@ impl Checkpointed for ActorCritic {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    /// The one-op SAC policy is the network it stands for: a PyTorch-default trunk, mean head and log-std
+    /// head drawn in that order from the same generator give the same mean, clipped log-std and gradients
+    /// (checked against candle's own ops on separate layers).
+    #[test]
+    fn the_squashed_gaussian_network_is_trunk_then_two_heads() {
+        let (obs_dim, action_dim, hidden, rows) = (5, 3, 8, 4);
+        let policy = SquashedGaussianPolicy::new(
+            (obs_dim, crate::nn::InputColumns::new(None).unwrap()),
+            action_dim,
+            hidden,
+            (-5.0, 2.0),
+            &mut ChaCha8Rng::seed_from_u64(7),
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let trunk =
+            Mlp::pytorch_default(&[obs_dim, hidden, hidden], Activation::Relu, &mut rng).unwrap();
+        let mean_head = Linear::pytorch_default(hidden, action_dim, &mut rng).unwrap();
+        let log_std_head = Linear::pytorch_default(hidden, action_dim, &mut rng).unwrap();
+        let obs = batch(&crate::nn::testing::values(rows * obs_dim, 2.0), obs_dim).unwrap();
+        let features = trunk.forward(&obs).unwrap().relu().unwrap();
+        let expected_mean = features.matmul(mean_head.weight.as_tensor()).unwrap();
+        let expected_mean = expected_mean.broadcast_add(mean_head.bias.as_tensor()).unwrap();
+        let expected_log_std = features.matmul(log_std_head.weight.as_tensor()).unwrap();
+        let expected_log_std = expected_log_std
+            .broadcast_add(log_std_head.bias.as_tensor())
+            .unwrap()
+            .clamp(-5.0, 2.0)
+            .unwrap();
+        let (mean, log_std) = policy.gaussian(&obs).unwrap();
+        let close = |a: &Tensor, b: &Tensor| crate::nn::testing::close(a, b, 1e-5);
+        assert!(close(&mean, &expected_mean), "mean");
+        assert!(close(&log_std, &expected_log_std), "log std");
+        // A loss on both heads: the first layer's weight gradient agrees.
+        let loss = |m: &Tensor, l: &Tensor| {
+            (m.sum_all().unwrap() + (l * 0.5).unwrap().sum_all().unwrap()).unwrap()
+        };
+        let grads = loss(&mean, &log_std).backward().unwrap();
+        let expected = loss(&expected_mean, &expected_log_std).backward().unwrap();
+        let first_layer = trunk.layers[0].weight.as_tensor();
+        let expected_dw = expected.get(first_layer).unwrap().flatten_all().unwrap();
+        let dw = grads.get(policy.net.params.as_tensor()).unwrap();
+        let dw = dw.flatten_all().unwrap().narrow(0, 0, obs_dim * hidden).unwrap();
+        assert!(close(&dw, &expected_dw), "first layer's weight gradient");
+    }
 
     /// The Gaussian log-probability and entropy match the closed forms at a hand-checked point.
     #[test]
