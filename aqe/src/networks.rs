@@ -3,7 +3,7 @@
 //! shared trunk, all members computed by one op ([`envs::nn::Ensemble`]), PyTorch's default init.
 
 use anyhow::Result;
-use candle_core::{Tensor, Var, D};
+use candle_core::{Tensor, Var};
 use envs::nn::{Ensemble, InputColumns};
 use rand_chacha::ChaCha8Rng;
 
@@ -29,10 +29,10 @@ impl CriticEnsemble {
 
     /// Every member's Q values, (members, batch, heads); `frozen`: gradients reach the action only.
     pub fn q(&self, obs: &Tensor, action: &Tensor, frozen: bool) -> Result<Tensor> {
-        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
+        let input = (&self.input.select(obs)?, action);
         Ok(match frozen {
-            true => self.ensemble.forward_frozen(&input)?,
-            false => self.ensemble.forward(&input)?,
+            true => self.ensemble.forward_pair(input, true)?,
+            false => self.ensemble.forward_pair(input, false)?,
         })
     }
 

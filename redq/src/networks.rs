@@ -33,18 +33,18 @@ impl CriticEnsemble {
 
     /// Every member's Q values, (members, batch); `frozen`: gradients reach the action only.
     pub fn q(&self, obs: &Tensor, action: &Tensor, frozen: bool) -> Result<Tensor> {
-        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
+        let input = (&self.input.select(obs)?, action);
         let q = match frozen {
-            true => self.ensemble.forward_frozen(&input)?,
-            false => self.ensemble.forward(&input)?,
+            true => self.ensemble.forward_pair(input, true)?,
+            false => self.ensemble.forward_pair(input, false)?,
         };
         Ok(q.squeeze(D::Minus1)?)
     }
 
     /// The Q values of the `chosen` members only, (chosen, batch), without weight gradients (targets).
     pub fn q_of(&self, obs: &Tensor, action: &Tensor, chosen: &[u32]) -> Result<Tensor> {
-        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
-        Ok(self.ensemble.forward_members(&input, chosen)?.squeeze(D::Minus1)?)
+        let input = (&self.input.select(obs)?, action);
+        Ok(self.ensemble.forward_members_pair(input, chosen)?.squeeze(D::Minus1)?)
     }
 
     pub fn vars(&self) -> Vec<Var> {

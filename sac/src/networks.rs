@@ -33,11 +33,7 @@ impl Critics {
     /// Both critics' Q values, (2, batch), in the graph (`frozen`: gradients reach the action, not the
     /// weights).
     pub fn q(&self, obs: &Tensor, action: &Tensor, frozen: bool) -> Result<Tensor> {
-        let input = Tensor::cat(&[&self.input.select(obs)?, action], D::Minus1)?;
-        let q = match frozen {
-            true => self.pair.forward_frozen(&input)?,
-            false => self.pair.forward(&input)?,
-        };
+        let q = self.pair.forward_pair((&self.input.select(obs)?, action), frozen)?;
         Ok(q.squeeze(D::Minus1)?)
     }
 

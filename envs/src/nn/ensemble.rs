@@ -18,7 +18,7 @@ mod linear;
 pub use linear::EnsembleLinear;
 
 use crate::nn::{f32_slice, matmul, with_f32, Mlp};
-use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Mutex;
 
@@ -60,20 +60,6 @@ impl EnsembleMlp {
     fn hidden_per_member(&self, batch: usize) -> usize {
         batch * self.sizes[1..self.sizes.len() - 1].iter().sum::<usize>()
     }
-
-    fn check(&self, x: &[usize], params: &[usize]) -> candle_core::Result<(usize, usize)> {
-        match (x, params) {
-            ([batch, inputs], [members, row])
-                if *inputs == self.sizes[0] && *row == Self::per_member(&self.sizes) =>
-            {
-                Ok((*batch, *members))
-            }
-            _ => candle_core::bail!(
-                "ensemble-mlp: x {x:?} and params {params:?} do not fit layers {:?}",
-                self.sizes
-            ),
-        }
-    }
 }
 
 /// Splits `members` into the two halves' ranges (all on the first when not parallel) and runs
@@ -102,20 +88,20 @@ fn split_members<R: Send>(
     vec![mine, other]
 }
 
-impl CustomOp2 for EnsembleMlp {
-    fn name(&self) -> &'static str {
-        "ensemble-mlp"
-    }
+/// One block of an ensemble op's input columns: `batch` rows of `width` values, row-major. The input x is
+/// its blocks side by side (concat(s, a) as s and a): the op reads each where it is, so no concatenated copy
+/// is made, and computes a block's gradient only when something tracks it (the action's, in a policy loss).
+type Block<'a> = (&'a [f32], usize);
 
-    fn cpu_fwd(
+impl EnsembleMlp {
+    /// The forward pass of every member on the input `blocks`: (y (members, batch, outputs), the hidden
+    /// activations kept for the backward).
+    fn forward_blocks(
         &self,
-        x: &CpuStorage,
-        xl: &Layout,
-        params: &CpuStorage,
-        pl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (batch, members) = self.check(xl.dims(), pl.dims())?;
-        let (x, params) = (f32_slice(self.name(), x, xl)?, f32_slice(self.name(), params, pl)?);
+        blocks: &[Block],
+        params: &[f32],
+        (batch, members): (usize, usize),
+    ) -> (Vec<f32>, Vec<f32>) {
         let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
         let offsets = self.layer_offsets();
         let kept = self.hidden_per_member(batch);
@@ -134,9 +120,9 @@ impl CustomOp2 for EnsembleMlp {
                 for (e, (y_e, hidden_e)) in range.zip(members_here) {
                     let p = &params[e * row..(e + 1) * row];
                     let (mut y_e, mut hidden_rest) = (Some(y_e), hidden_e);
-                    let mut input: &[f32] = x;
+                    let mut input: Vec<Block> = blocks.to_vec();
                     for (l, pair) in self.sizes.windows(2).enumerate() {
-                        let (fan_in, fan_out) = (pair[0], pair[1]);
+                        let fan_out = pair[1];
                         let last = l + 2 == self.sizes.len();
                         // Hidden layers write into the kept activations, the last one into y.
                         let out: &mut [f32] = if last {
@@ -151,26 +137,211 @@ impl CustomOp2 for EnsembleMlp {
                         for r in out.chunks_exact_mut(fan_out) {
                             r.copy_from_slice(&p[b..b + fan_out]);
                         }
-                        matmul(
-                            (batch, fan_out, fan_in),
-                            out,
-                            true,
-                            input,
-                            (fan_in as isize, 1),
-                            &p[w..w + fan_in * fan_out],
-                            (fan_out as isize, 1),
-                        );
+                        // x W = sum over blocks of block * (W's rows for that block's columns).
+                        let mut first_row = 0;
+                        for &(data, width) in &input {
+                            let rows =
+                                &p[w + first_row * fan_out..w + (first_row + width) * fan_out];
+                            matmul(
+                                (batch, fan_out, width),
+                                out,
+                                true,
+                                data,
+                                (width as isize, 1),
+                                rows,
+                                (fan_out as isize, 1),
+                            );
+                            first_row += width;
+                        }
                         if !last {
                             for v in out.iter_mut() {
                                 *v = v.max(0.0);
                             }
                         }
-                        input = out;
+                        input = vec![(out, fan_out)];
                     }
                 }
             },
         );
+        (y, hidden)
+    }
+
+    /// The backward pass: the gradient of each input block that `want_dx` asks for (summed over the
+    /// members, which share the input), and of the parameters if `want_dparams`.
+    fn backward_blocks(
+        &self,
+        (blocks, want_dx): (&[Block], &[bool]),
+        (params, want_dparams): (&[f32], bool),
+        dy: &[f32],
+        (batch, members): (usize, usize),
+    ) -> (Vec<Option<Vec<f32>>>, Option<Vec<f32>>) {
+        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
+        let widest = *self.sizes.iter().max().unwrap();
+        let offsets = self.layer_offsets();
+        let kept = self.hidden_per_member(batch);
+        let guard = self.hidden.lock().expect("ensemble-mlp cache");
+        let hidden: &[f32] = &guard;
+        let mut dparams = vec![0.0f32; if want_dparams { members * row } else { 0 }];
+        let dparams_row = if want_dparams { row } else { 0 };
+        let halves = split_members(
+            members,
+            self.parallel,
+            vec![(&mut dparams, dparams_row)],
+            |range, mut outs| {
+                let dparams_part = outs.pop().unwrap();
+                let mut dxs: Vec<Option<Vec<f32>>> = blocks
+                    .iter()
+                    .zip(want_dx)
+                    .map(|(&(_, width), &want)| want.then(|| vec![0.0f32; batch * width]))
+                    .collect();
+                let (mut grad, mut next_grad) =
+                    (vec![0.0f32; batch * widest], vec![0.0f32; batch * widest]);
+                for (i, e) in range.clone().enumerate() {
+                    let p = &params[e * row..(e + 1) * row];
+                    let h = &hidden[e * kept..(e + 1) * kept];
+                    // The kept hidden activations: the input of every layer but the first.
+                    let mut hidden_inputs: Vec<&[f32]> = Vec::new();
+                    let mut start = 0;
+                    for &width in &self.sizes[1..self.sizes.len() - 1] {
+                        hidden_inputs.push(&h[start..start + batch * width]);
+                        start += batch * width;
+                    }
+                    grad[..batch * outputs]
+                        .copy_from_slice(&dy[e * batch * outputs..(e + 1) * batch * outputs]);
+                    for l in (0..self.sizes.len() - 1).rev() {
+                        let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+                        let (w, b) = offsets[l];
+                        let g = &grad[..batch * fan_out];
+                        let inputs: Vec<Block> = if l == 0 {
+                            blocks.to_vec()
+                        } else {
+                            vec![(hidden_inputs[l - 1], fan_in)]
+                        };
+                        if want_dparams {
+                            let dp = &mut dparams_part[i * row..(i + 1) * row];
+                            // dW = x^T g (block by block: each block's rows of W), db = column sums of g
+                            let mut first_row = 0;
+                            for &(a, width) in &inputs {
+                                let start = w + first_row * fan_out;
+                                matmul(
+                                    (width, fan_out, batch),
+                                    &mut dp[start..start + width * fan_out],
+                                    false,
+                                    a,
+                                    (1, width as isize),
+                                    g,
+                                    (fan_out as isize, 1),
+                                );
+                                first_row += width;
+                            }
+                            let db = &mut dp[b..b + fan_out];
+                            for r in g.chunks_exact(fan_out) {
+                                for (s, v) in db.iter_mut().zip(r) {
+                                    *s += v;
+                                }
+                            }
+                        }
+                        let w_t = (1, fan_out as isize);
+                        if l == 0 {
+                            // dx_block += g W_block^T, summed over the members sharing x
+                            let mut first_row = 0;
+                            for (&(_, width), dx) in blocks.iter().zip(dxs.iter_mut()) {
+                                if let Some(dx) = dx {
+                                    let start = w + first_row * fan_out;
+                                    matmul(
+                                        (batch, width, fan_out),
+                                        dx,
+                                        true,
+                                        g,
+                                        (fan_out as isize, 1),
+                                        &p[start..start + width * fan_out],
+                                        w_t,
+                                    );
+                                }
+                                first_row += width;
+                            }
+                            break;
+                        }
+                        // Back through the layer, then through the ReLU that made its input.
+                        let below = &mut next_grad[..batch * fan_in];
+                        matmul(
+                            (batch, fan_in, fan_out),
+                            below,
+                            false,
+                            g,
+                            (fan_out as isize, 1),
+                            &p[w..w + fan_in * fan_out],
+                            w_t,
+                        );
+                        for (d, &v) in below.iter_mut().zip(hidden_inputs[l - 1]) {
+                            *d = if v > 0.0 { *d } else { 0.0 };
+                        }
+                        std::mem::swap(&mut grad, &mut next_grad);
+                    }
+                }
+                dxs
+            },
+        );
+        // The halves' input gradients add up.
+        let mut halves = halves.into_iter();
+        let mut dxs = halves.next().expect("at least one half");
+        for half in halves {
+            for (sum, part) in dxs.iter_mut().zip(half) {
+                if let (Some(sum), Some(part)) = (sum.as_mut(), part) {
+                    sum.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
+                }
+            }
+        }
+        (dxs, want_dparams.then_some(dparams))
+    }
+
+    /// (batch, members) of blocks of these widths and params of these dims, or an error naming the shapes.
+    fn check_blocks(
+        &self,
+        blocks: &[&[usize]],
+        params: &[usize],
+    ) -> candle_core::Result<(usize, usize)> {
+        let batch = blocks.first().and_then(|d| d.first()).copied().unwrap_or(0);
+        let widths: Option<usize> = blocks
+            .iter()
+            .map(|d| match d {
+                [rows, width] if *rows == batch => Some(*width),
+                _ => None,
+            })
+            .sum();
+        match (widths, params) {
+            (Some(inputs), [members, row])
+                if inputs == self.sizes[0] && *row == Self::per_member(&self.sizes) =>
+            {
+                Ok((batch, *members))
+            }
+            _ => candle_core::bail!(
+                "ensemble-mlp: inputs {blocks:?} and params {params:?} do not fit layers {:?}",
+                self.sizes
+            ),
+        }
+    }
+}
+
+/// x (batch, inputs) and the parameters.
+impl CustomOp2 for EnsembleMlp {
+    fn name(&self) -> &'static str {
+        "ensemble-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        params: &CpuStorage,
+        pl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (batch, members) = self.check_blocks(&[xl.dims()], pl.dims())?;
+        let op = CustomOp2::name(self);
+        let (x, params) = (f32_slice(op, x, xl)?, f32_slice(op, params, pl)?);
+        let (y, hidden) = self.forward_blocks(&[(x, self.sizes[0])], params, (batch, members));
         *self.hidden.lock().expect("ensemble-mlp cache") = hidden;
+        let outputs = *self.sizes.last().unwrap();
         Ok((CpuStorage::F32(y), Shape::from((members, batch, outputs))))
     }
 
@@ -181,128 +352,97 @@ impl CustomOp2 for EnsembleMlp {
         _y: &Tensor,
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (batch, members) = self.check(x.dims(), params.dims())?;
+        let (batch, members) = self.check_blocks(&[x.dims()], params.dims())?;
         let (want_dx, want_dparams) = (x.track_op(), params.track_op());
         if !want_dx && !want_dparams {
             return Ok((None, None));
         }
-        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
-        let inputs = self.sizes[0];
-        let widest = *self.sizes.iter().max().unwrap();
-        let offsets = self.layer_offsets();
-        let kept = self.hidden_per_member(batch);
-        let guard = self.hidden.lock().expect("ensemble-mlp cache");
-        let hidden: &[f32] = &guard;
-        let mut dparams = vec![0.0f32; if want_dparams { members * row } else { 0 }];
-        let dparams_row = if want_dparams { row } else { 0 };
-        let op = self.name();
-        let dxs = with_f32(op, x, |x_data| {
+        let op = CustomOp2::name(self);
+        let (mut dxs, dparams) = with_f32(op, x, |x_data| {
             with_f32(op, params, |p_data| {
                 with_f32(op, dy, |dy_data| {
-                    Ok(split_members(
-                        members,
-                        self.parallel,
-                        vec![(&mut dparams, dparams_row)],
-                        |range, mut outs| {
-                            let dparams_part = outs.pop().unwrap();
-                            let mut dx = vec![0.0f32; if want_dx { batch * inputs } else { 0 }];
-                            let (mut grad, mut next_grad) =
-                                (vec![0.0f32; batch * widest], vec![0.0f32; batch * widest]);
-                            for (i, e) in range.clone().enumerate() {
-                                let p = &p_data[e * row..(e + 1) * row];
-                                let h = &hidden[e * kept..(e + 1) * kept];
-                                // The input of each layer: x, then the kept hidden activations.
-                                let mut layer_inputs: Vec<&[f32]> = vec![x_data];
-                                let mut start = 0;
-                                for &width in &self.sizes[1..self.sizes.len() - 1] {
-                                    layer_inputs.push(&h[start..start + batch * width]);
-                                    start += batch * width;
-                                }
-                                grad[..batch * outputs].copy_from_slice(
-                                    &dy_data[e * batch * outputs..(e + 1) * batch * outputs],
-                                );
-                                for l in (0..self.sizes.len() - 1).rev() {
-                                    let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-                                    let (w, b) = offsets[l];
-                                    let g = &grad[..batch * fan_out];
-                                    let a = layer_inputs[l];
-                                    if want_dparams {
-                                        let dp = &mut dparams_part[i * row..(i + 1) * row];
-                                        // dW = a^T g, db = column sums of g
-                                        matmul(
-                                            (fan_in, fan_out, batch),
-                                            &mut dp[w..w + fan_in * fan_out],
-                                            false,
-                                            a,
-                                            (1, fan_in as isize),
-                                            g,
-                                            (fan_out as isize, 1),
-                                        );
-                                        let db = &mut dp[b..b + fan_out];
-                                        for r in g.chunks_exact(fan_out) {
-                                            for (s, v) in db.iter_mut().zip(r) {
-                                                *s += v;
-                                            }
-                                        }
-                                    }
-                                    let w_t = (1, fan_out as isize);
-                                    let weights = &p[w..w + fan_in * fan_out];
-                                    if l == 0 {
-                                        if want_dx {
-                                            // dx += g W^T, summed over the members sharing x
-                                            matmul(
-                                                (batch, fan_in, fan_out),
-                                                &mut dx,
-                                                true,
-                                                g,
-                                                (fan_out as isize, 1),
-                                                weights,
-                                                w_t,
-                                            );
-                                        }
-                                        break;
-                                    }
-                                    // Back through the layer, then through the ReLU that made `a`.
-                                    let below = &mut next_grad[..batch * fan_in];
-                                    matmul(
-                                        (batch, fan_in, fan_out),
-                                        below,
-                                        false,
-                                        g,
-                                        (fan_out as isize, 1),
-                                        weights,
-                                        w_t,
-                                    );
-                                    for (d, &v) in below.iter_mut().zip(a) {
-                                        *d = if v > 0.0 { *d } else { 0.0 };
-                                    }
-                                    std::mem::swap(&mut grad, &mut next_grad);
-                                }
-                            }
-                            dx
-                        },
+                    Ok(self.backward_blocks(
+                        (&[(x_data, self.sizes[0])], &[want_dx]),
+                        (p_data, want_dparams),
+                        dy_data,
+                        (batch, members),
                     ))
                 })
             })
         })?;
-        let dx = if want_dx {
-            let mut parts = dxs.into_iter();
-            let mut dx = parts.next().unwrap();
-            for part in parts {
-                for (a, b) in dx.iter_mut().zip(&part) {
-                    *a += b;
-                }
-            }
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?)
-        } else {
-            None
-        };
-        let dparams = if want_dparams {
-            Some(Tensor::from_vec(dparams, params.shape(), params.device())?)
-        } else {
-            None
-        };
+        let dx =
+            dxs.pop().flatten().map(|d| Tensor::from_vec(d, x.shape(), x.device())).transpose()?;
+        let dparams =
+            dparams.map(|d| Tensor::from_vec(d, params.shape(), params.device())).transpose()?;
         Ok((dx, dparams))
+    }
+}
+
+/// Q(s, a)-style input given as two blocks, s (batch, s_width) and a (batch, a_width), and the parameters:
+/// the first layer reads both in place, and only the tracked ones get a gradient.
+impl CustomOp3 for EnsembleMlp {
+    fn name(&self) -> &'static str {
+        "ensemble-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        sl: &Layout,
+        a: &CpuStorage,
+        al: &Layout,
+        params: &CpuStorage,
+        pl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (batch, members) = self.check_blocks(&[sl.dims(), al.dims()], pl.dims())?;
+        let op = CustomOp3::name(self);
+        let (s_data, a_data) = (f32_slice(op, s, sl)?, f32_slice(op, a, al)?);
+        let blocks = [(s_data, sl.dims()[1]), (a_data, al.dims()[1])];
+        let (y, hidden) =
+            self.forward_blocks(&blocks, f32_slice(op, params, pl)?, (batch, members));
+        *self.hidden.lock().expect("ensemble-mlp cache") = hidden;
+        let outputs = *self.sizes.last().unwrap();
+        Ok((CpuStorage::F32(y), Shape::from((members, batch, outputs))))
+    }
+
+    fn bwd(
+        &self,
+        s: &Tensor,
+        a: &Tensor,
+        params: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (batch, members) = self.check_blocks(&[s.dims(), a.dims()], params.dims())?;
+        let want = [s.track_op(), a.track_op()];
+        let want_dparams = params.track_op();
+        if want == [false, false] && !want_dparams {
+            return Ok((None, None, None));
+        }
+        let op = CustomOp3::name(self);
+        let (dxs, dparams) = with_f32(op, s, |s_data| {
+            with_f32(op, a, |a_data| {
+                with_f32(op, params, |p_data| {
+                    with_f32(op, dy, |dy_data| {
+                        let blocks = [(s_data, s.dim(1)?), (a_data, a.dim(1)?)];
+                        Ok(self.backward_blocks(
+                            (&blocks, &want),
+                            (p_data, want_dparams),
+                            dy_data,
+                            (batch, members),
+                        ))
+                    })
+                })
+            })
+        })?;
+        let mut dxs = dxs.into_iter();
+        let mut block_grad = |t: &Tensor| {
+            dxs.next().flatten().map(|d| Tensor::from_vec(d, t.shape(), t.device())).transpose()
+        };
+        let (ds, da) = (block_grad(s)?, block_grad(a)?);
+        let dparams =
+            dparams.map(|d| Tensor::from_vec(d, params.shape(), params.device())).transpose()?;
+        Ok((ds, da, dparams))
     }
 }
 
@@ -381,6 +521,38 @@ impl Ensemble {
         let index = Tensor::from_slice(chosen, chosen.len(), x.device())?;
         let params = self.params.as_tensor().detach().index_select(&index, 0)?;
         self.run(&params, x)
+    }
+
+    /// Every member's outputs for the input concat(s, a), given as its two parts `(s, a)` so that it is never
+    /// copied together: (members, batch, outputs). The weights get gradients unless `frozen`; s and a get
+    /// them when they track one (a policy loss through frozen critics: the action's only).
+    pub fn forward_pair(
+        &self,
+        (s, a): (&Tensor, &Tensor),
+        frozen: bool,
+    ) -> candle_core::Result<Tensor> {
+        let params = match frozen {
+            true => self.params.as_tensor().detach(),
+            false => self.params.as_tensor().clone(),
+        };
+        self.run_pair(&params, (s, a))
+    }
+
+    /// [`Ensemble::forward_pair`] of the `chosen` members only, (chosen, batch, outputs), without weight
+    /// gradients.
+    pub fn forward_members_pair(
+        &self,
+        (s, a): (&Tensor, &Tensor),
+        chosen: &[u32],
+    ) -> candle_core::Result<Tensor> {
+        let index = Tensor::from_slice(chosen, chosen.len(), s.device())?;
+        let params = self.params.as_tensor().detach().index_select(&index, 0)?;
+        self.run_pair(&params, (s, a))
+    }
+
+    fn run_pair(&self, params: &Tensor, (s, a): (&Tensor, &Tensor)) -> candle_core::Result<Tensor> {
+        let op = EnsembleMlp::new(&self.sizes, self.parallel);
+        s.contiguous()?.apply_op3(&a.contiguous()?, params, op)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -476,6 +648,51 @@ mod tests {
             .unwrap();
         let grads = frozen.sum(D::Minus1).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&params).is_none() && grads.get(&x).is_some());
+    }
+
+    /// The input given as two blocks (s, a) is the concatenated input: the same outputs and the same
+    /// gradients of s, a (the concatenation's columns) and the weights, on one thread and on two; with only
+    /// the action tracked (a policy loss through frozen critics), only the action gets one.
+    #[test]
+    fn two_input_blocks_are_their_concatenation() {
+        let device = Device::Cpu;
+        let (sizes, members, batch, s_width) = ([5, 6, 4, 2], 2, 7, 3);
+        let row = EnsembleMlp::per_member(&sizes);
+        let var = |n: usize, scale: f32, shape: (usize, usize)| {
+            Var::from_tensor(&Tensor::from_vec(values(n, scale), shape, &device).unwrap()).unwrap()
+        };
+        let s = var(batch * s_width, 0.3, (batch, s_width));
+        let a = var(batch * (5 - s_width), -0.5, (batch, 5 - s_width));
+        let params = var(members * row, 0.1, (members, row));
+        let weights =
+            Tensor::from_vec(values(members * batch * 2, 0.2), (members, batch, 2), &device)
+                .unwrap();
+        let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
+        let x = Tensor::cat(&[s.as_tensor(), a.as_tensor()], 1).unwrap();
+        let expected = x.apply_op2(params.as_tensor(), EnsembleMlp::new(&sizes, false)).unwrap();
+        let expected_grads = loss(&expected).backward().unwrap();
+        for parallel in [false, true] {
+            let op = EnsembleMlp::new(&sizes, parallel);
+            let ours = s.as_tensor().apply_op3(a.as_tensor(), params.as_tensor(), op).unwrap();
+            assert!(close(&ours, &expected), "forward, parallel {parallel}");
+            let grads = loss(&ours).backward().unwrap();
+            for v in [&s, &a, &params] {
+                assert!(
+                    close(grads.get(v).unwrap(), expected_grads.get(v).unwrap()),
+                    "gradient of {:?}, parallel {parallel}",
+                    v.dims()
+                );
+            }
+        }
+        let op = EnsembleMlp::new(&sizes, true);
+        let frozen = s
+            .as_tensor()
+            .detach()
+            .apply_op3(a.as_tensor(), &params.as_tensor().detach(), op)
+            .unwrap();
+        let grads = loss(&frozen).backward().unwrap();
+        assert!(grads.get(&params).is_none() && grads.get(&s).is_none());
+        assert!(close(grads.get(&a).unwrap(), expected_grads.get(&a).unwrap()));
     }
 
     #[test]
