@@ -93,20 +93,42 @@ fn split_members<R: Send>(
 /// is made, and computes a block's gradient only when something tracks it (the action's, in a policy loss).
 type Block<'a> = (&'a [f32], usize);
 
+/// The blocks' first `rows` rows and the rest.
+fn rows_of<'a>(blocks: &[Block<'a>], rows: usize) -> (Vec<Block<'a>>, Vec<Block<'a>>) {
+    blocks
+        .iter()
+        .map(|&(data, width)| {
+            let (first, rest) = data.split_at(rows * width);
+            ((first, width), (rest, width))
+        })
+        .unzip()
+}
+
 impl EnsembleMlp {
     /// The forward pass of every member on the input `blocks`: (y (members, batch, outputs), the hidden
-    /// activations kept for the backward).
+    /// activations kept for the backward). Members split over two threads; a single member (a policy)
+    /// splits its batch instead, each thread running the whole network on half of the rows (its hidden
+    /// activations are then kept as those of two members of half the batch).
     fn forward_blocks(
         &self,
         blocks: &[Block],
         params: &[f32],
         (batch, members): (usize, usize),
     ) -> (Vec<f32>, Vec<f32>) {
-        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
-        let offsets = self.layer_offsets();
+        let outputs = *self.sizes.last().unwrap();
         let kept = self.hidden_per_member(batch);
         let mut y = vec![0.0f32; members * batch * outputs];
         let mut hidden = vec![0.0f32; members * kept];
+        if let Some(first_rows) = self.row_split(batch, members) {
+            let (y0, y1) = y.split_at_mut(first_rows * outputs);
+            let (h0, h1) = hidden.split_at_mut(self.hidden_per_member(first_rows));
+            let (b0, b1) = rows_of(blocks, first_rows);
+            crate::nn::on_two_threads(
+                || self.forward_members(&b0, params, (first_rows, 0..1), (y0, h0)),
+                || self.forward_members(&b1, params, (batch - first_rows, 0..1), (y1, h1)),
+            );
+            return (y, hidden);
+        }
         split_members(
             members,
             self.parallel,
@@ -114,56 +136,73 @@ impl EnsembleMlp {
             |range, mut outs| {
                 let hidden_part = outs.pop().unwrap();
                 let y_part = outs.pop().unwrap();
-                let members_here = y_part
-                    .chunks_exact_mut(batch * outputs)
-                    .zip(hidden_part.chunks_exact_mut(kept));
-                for (e, (y_e, hidden_e)) in range.zip(members_here) {
-                    let p = &params[e * row..(e + 1) * row];
-                    let (mut y_e, mut hidden_rest) = (Some(y_e), hidden_e);
-                    let mut input: Vec<Block> = blocks.to_vec();
-                    for (l, pair) in self.sizes.windows(2).enumerate() {
-                        let fan_out = pair[1];
-                        let last = l + 2 == self.sizes.len();
-                        // Hidden layers write into the kept activations, the last one into y.
-                        let out: &mut [f32] = if last {
-                            y_e.take().expect("one last layer")
-                        } else {
-                            let (this, rest) =
-                                std::mem::take(&mut hidden_rest).split_at_mut(batch * fan_out);
-                            hidden_rest = rest;
-                            this
-                        };
-                        let (w, b) = offsets[l];
-                        for r in out.chunks_exact_mut(fan_out) {
-                            r.copy_from_slice(&p[b..b + fan_out]);
-                        }
-                        // x W = sum over blocks of block * (W's rows for that block's columns).
-                        let mut first_row = 0;
-                        for &(data, width) in &input {
-                            let rows =
-                                &p[w + first_row * fan_out..w + (first_row + width) * fan_out];
-                            matmul(
-                                (batch, fan_out, width),
-                                out,
-                                true,
-                                data,
-                                (width as isize, 1),
-                                rows,
-                                (fan_out as isize, 1),
-                            );
-                            first_row += width;
-                        }
-                        if !last {
-                            for v in out.iter_mut() {
-                                *v = v.max(0.0);
-                            }
-                        }
-                        input = vec![(out, fan_out)];
-                    }
-                }
+                self.forward_members(blocks, params, (batch, range), (y_part, hidden_part));
             },
         );
         (y, hidden)
+    }
+
+    /// The rows the first thread takes when a single member splits its batch over two threads.
+    fn row_split(&self, batch: usize, members: usize) -> Option<usize> {
+        (self.parallel && members == 1 && batch >= 2).then_some(batch / 2)
+    }
+
+    /// The forward pass of the members in `range` on `batch` rows, into their outputs and kept activations.
+    fn forward_members(
+        &self,
+        blocks: &[Block],
+        params: &[f32],
+        (batch, range): (usize, std::ops::Range<usize>),
+        (y_part, hidden_part): (&mut [f32], &mut [f32]),
+    ) {
+        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
+        let offsets = self.layer_offsets();
+        let kept = self.hidden_per_member(batch);
+        let members_here =
+            y_part.chunks_exact_mut(batch * outputs).zip(hidden_part.chunks_exact_mut(kept));
+        for (e, (y_e, hidden_e)) in range.zip(members_here) {
+            let p = &params[e * row..(e + 1) * row];
+            let (mut y_e, mut hidden_rest) = (Some(y_e), hidden_e);
+            let mut input: Vec<Block> = blocks.to_vec();
+            for (l, pair) in self.sizes.windows(2).enumerate() {
+                let fan_out = pair[1];
+                let last = l + 2 == self.sizes.len();
+                // Hidden layers write into the kept activations, the last one into y.
+                let out: &mut [f32] = if last {
+                    y_e.take().expect("one last layer")
+                } else {
+                    let (this, rest) =
+                        std::mem::take(&mut hidden_rest).split_at_mut(batch * fan_out);
+                    hidden_rest = rest;
+                    this
+                };
+                let (w, b) = offsets[l];
+                for r in out.chunks_exact_mut(fan_out) {
+                    r.copy_from_slice(&p[b..b + fan_out]);
+                }
+                // x W = sum over blocks of block * (W's rows for that block's columns).
+                let mut first_row = 0;
+                for &(data, width) in &input {
+                    let rows = &p[w + first_row * fan_out..w + (first_row + width) * fan_out];
+                    matmul(
+                        (batch, fan_out, width),
+                        out,
+                        true,
+                        data,
+                        (width as isize, 1),
+                        rows,
+                        (fan_out as isize, 1),
+                    );
+                    first_row += width;
+                }
+                if !last {
+                    for v in out.iter_mut() {
+                        *v = v.max(0.0);
+                    }
+                }
+                input = vec![(out, fan_out)];
+            }
+        }
     }
 
     /// The backward pass: the gradient of each input block that `want_dx` asks for (summed over the
@@ -176,110 +215,57 @@ impl EnsembleMlp {
         (batch, members): (usize, usize),
     ) -> (Vec<Option<Vec<f32>>>, Option<Vec<f32>>) {
         let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
-        let widest = *self.sizes.iter().max().unwrap();
-        let offsets = self.layer_offsets();
-        let kept = self.hidden_per_member(batch);
         let guard = self.hidden.lock().expect("ensemble-mlp cache");
         let hidden: &[f32] = &guard;
-        let mut dparams = vec![0.0f32; if want_dparams { members * row } else { 0 }];
         let dparams_row = if want_dparams { row } else { 0 };
+        if let Some(first_rows) = self.row_split(batch, members) {
+            // Each half of the rows: its input and output gradient rows, its kept activations, its own
+            // parameter gradient; the two parameter gradients add up, the input gradients stack.
+            let (b0, b1) = rows_of(blocks, first_rows);
+            let (dy0, dy1) = dy.split_at(first_rows * outputs);
+            let (h0, h1) = hidden.split_at(self.hidden_per_member(first_rows));
+            let half = |b: &[Block], rows: usize, dy: &[f32], h: &[f32]| {
+                let mut dparams = vec![0.0f32; dparams_row];
+                let dxs = self.backward_members(
+                    (b, want_dx),
+                    params,
+                    (dy, h),
+                    rows,
+                    (0..1, &mut dparams),
+                );
+                (dxs, dparams)
+            };
+            let ((dx0, mut dparams), (dx1, dparams1)) = crate::nn::on_two_threads(
+                || half(&b0, first_rows, dy0, h0),
+                || half(&b1, batch - first_rows, dy1, h1),
+            );
+            dparams.iter_mut().zip(&dparams1).for_each(|(a, b)| *a += b);
+            let dxs = dx0
+                .into_iter()
+                .zip(dx1)
+                .map(|(first, second)| {
+                    first.zip(second).map(|(first, second)| [first, second].concat())
+                })
+                .collect();
+            return (dxs, want_dparams.then_some(dparams));
+        }
+        let kept = self.hidden_per_member(batch);
+        let mut dparams = vec![0.0f32; members * dparams_row];
         let halves = split_members(
             members,
             self.parallel,
             vec![(&mut dparams, dparams_row)],
             |range, mut outs| {
                 let dparams_part = outs.pop().unwrap();
-                let mut dxs: Vec<Option<Vec<f32>>> = blocks
-                    .iter()
-                    .zip(want_dx)
-                    .map(|(&(_, width), &want)| want.then(|| vec![0.0f32; batch * width]))
-                    .collect();
-                let (mut grad, mut next_grad) =
-                    (vec![0.0f32; batch * widest], vec![0.0f32; batch * widest]);
-                for (i, e) in range.clone().enumerate() {
-                    let p = &params[e * row..(e + 1) * row];
-                    let h = &hidden[e * kept..(e + 1) * kept];
-                    // The kept hidden activations: the input of every layer but the first.
-                    let mut hidden_inputs: Vec<&[f32]> = Vec::new();
-                    let mut start = 0;
-                    for &width in &self.sizes[1..self.sizes.len() - 1] {
-                        hidden_inputs.push(&h[start..start + batch * width]);
-                        start += batch * width;
-                    }
-                    grad[..batch * outputs]
-                        .copy_from_slice(&dy[e * batch * outputs..(e + 1) * batch * outputs]);
-                    for l in (0..self.sizes.len() - 1).rev() {
-                        let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-                        let (w, b) = offsets[l];
-                        let g = &grad[..batch * fan_out];
-                        let inputs: Vec<Block> = if l == 0 {
-                            blocks.to_vec()
-                        } else {
-                            vec![(hidden_inputs[l - 1], fan_in)]
-                        };
-                        if want_dparams {
-                            let dp = &mut dparams_part[i * row..(i + 1) * row];
-                            // dW = x^T g (block by block: each block's rows of W), db = column sums of g
-                            let mut first_row = 0;
-                            for &(a, width) in &inputs {
-                                let start = w + first_row * fan_out;
-                                matmul(
-                                    (width, fan_out, batch),
-                                    &mut dp[start..start + width * fan_out],
-                                    false,
-                                    a,
-                                    (1, width as isize),
-                                    g,
-                                    (fan_out as isize, 1),
-                                );
-                                first_row += width;
-                            }
-                            let db = &mut dp[b..b + fan_out];
-                            for r in g.chunks_exact(fan_out) {
-                                for (s, v) in db.iter_mut().zip(r) {
-                                    *s += v;
-                                }
-                            }
-                        }
-                        let w_t = (1, fan_out as isize);
-                        if l == 0 {
-                            // dx_block += g W_block^T, summed over the members sharing x
-                            let mut first_row = 0;
-                            for (&(_, width), dx) in blocks.iter().zip(dxs.iter_mut()) {
-                                if let Some(dx) = dx {
-                                    let start = w + first_row * fan_out;
-                                    matmul(
-                                        (batch, width, fan_out),
-                                        dx,
-                                        true,
-                                        g,
-                                        (fan_out as isize, 1),
-                                        &p[start..start + width * fan_out],
-                                        w_t,
-                                    );
-                                }
-                                first_row += width;
-                            }
-                            break;
-                        }
-                        // Back through the layer, then through the ReLU that made its input.
-                        let below = &mut next_grad[..batch * fan_in];
-                        matmul(
-                            (batch, fan_in, fan_out),
-                            below,
-                            false,
-                            g,
-                            (fan_out as isize, 1),
-                            &p[w..w + fan_in * fan_out],
-                            w_t,
-                        );
-                        for (d, &v) in below.iter_mut().zip(hidden_inputs[l - 1]) {
-                            *d = if v > 0.0 { *d } else { 0.0 };
-                        }
-                        std::mem::swap(&mut grad, &mut next_grad);
-                    }
-                }
-                dxs
+                let h = &hidden[range.start * kept..range.end * kept];
+                let dy = &dy[range.start * batch * outputs..range.end * batch * outputs];
+                self.backward_members(
+                    (blocks, want_dx),
+                    params,
+                    (dy, h),
+                    batch,
+                    (range, dparams_part),
+                )
             },
         );
         // The halves' input gradients add up.
@@ -293,6 +279,112 @@ impl EnsembleMlp {
             }
         }
         (dxs, want_dparams.then_some(dparams))
+    }
+
+    /// The backward pass of the members in `range` on `batch` rows: `dy` and `hidden` are theirs (from the
+    /// range's first member), `dparams_part` their parameter gradient rows (empty: not wanted). Returns the
+    /// input blocks' gradients summed over these members.
+    fn backward_members(
+        &self,
+        (blocks, want_dx): (&[Block], &[bool]),
+        params: &[f32],
+        (dy, hidden): (&[f32], &[f32]),
+        batch: usize,
+        (range, dparams_part): (std::ops::Range<usize>, &mut [f32]),
+    ) -> Vec<Option<Vec<f32>>> {
+        let (row, outputs) = (Self::per_member(&self.sizes), *self.sizes.last().unwrap());
+        let widest = *self.sizes.iter().max().unwrap();
+        let offsets = self.layer_offsets();
+        let kept = self.hidden_per_member(batch);
+        let want_dparams = !dparams_part.is_empty();
+        let mut dxs: Vec<Option<Vec<f32>>> = blocks
+            .iter()
+            .zip(want_dx)
+            .map(|(&(_, width), &want)| want.then(|| vec![0.0f32; batch * width]))
+            .collect();
+        let (mut grad, mut next_grad) =
+            (vec![0.0f32; batch * widest], vec![0.0f32; batch * widest]);
+        for (i, e) in range.enumerate() {
+            let p = &params[e * row..(e + 1) * row];
+            let h = &hidden[i * kept..(i + 1) * kept];
+            // The kept hidden activations: the input of every layer but the first.
+            let mut hidden_inputs: Vec<&[f32]> = Vec::new();
+            let mut start = 0;
+            for &width in &self.sizes[1..self.sizes.len() - 1] {
+                hidden_inputs.push(&h[start..start + batch * width]);
+                start += batch * width;
+            }
+            grad[..batch * outputs]
+                .copy_from_slice(&dy[i * batch * outputs..(i + 1) * batch * outputs]);
+            for l in (0..self.sizes.len() - 1).rev() {
+                let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+                let (w, b) = offsets[l];
+                let g = &grad[..batch * fan_out];
+                let inputs: Vec<Block> =
+                    if l == 0 { blocks.to_vec() } else { vec![(hidden_inputs[l - 1], fan_in)] };
+                if want_dparams {
+                    let dp = &mut dparams_part[i * row..(i + 1) * row];
+                    // dW = x^T g (block by block: each block's rows of W), db = column sums of g
+                    let mut first_row = 0;
+                    for &(a, width) in &inputs {
+                        let start = w + first_row * fan_out;
+                        matmul(
+                            (width, fan_out, batch),
+                            &mut dp[start..start + width * fan_out],
+                            false,
+                            a,
+                            (1, width as isize),
+                            g,
+                            (fan_out as isize, 1),
+                        );
+                        first_row += width;
+                    }
+                    let db = &mut dp[b..b + fan_out];
+                    for r in g.chunks_exact(fan_out) {
+                        for (s, v) in db.iter_mut().zip(r) {
+                            *s += v;
+                        }
+                    }
+                }
+                let w_t = (1, fan_out as isize);
+                if l == 0 {
+                    // dx_block += g W_block^T, summed over the members sharing x
+                    let mut first_row = 0;
+                    for (&(_, width), dx) in blocks.iter().zip(dxs.iter_mut()) {
+                        if let Some(dx) = dx {
+                            let start = w + first_row * fan_out;
+                            matmul(
+                                (batch, width, fan_out),
+                                dx,
+                                true,
+                                g,
+                                (fan_out as isize, 1),
+                                &p[start..start + width * fan_out],
+                                w_t,
+                            );
+                        }
+                        first_row += width;
+                    }
+                    break;
+                }
+                // Back through the layer, then through the ReLU that made its input.
+                let below = &mut next_grad[..batch * fan_in];
+                matmul(
+                    (batch, fan_in, fan_out),
+                    below,
+                    false,
+                    g,
+                    (fan_out as isize, 1),
+                    &p[w..w + fan_in * fan_out],
+                    w_t,
+                );
+                for (d, &v) in below.iter_mut().zip(hidden_inputs[l - 1]) {
+                    *d = if v > 0.0 { *d } else { 0.0 };
+                }
+                std::mem::swap(&mut grad, &mut next_grad);
+            }
+        }
+        dxs
     }
 
     /// (batch, members) of blocks of these widths and params of these dims, or an error naming the shapes.
@@ -606,12 +698,18 @@ mod tests {
         Tensor::stack(&outs, 0).unwrap()
     }
 
-    /// Forward and both gradients agree with candle's own ops, on one thread and on two, and frozen
-    /// parameters get no gradient.
+    /// Forward and both gradients agree with candle's own ops, on one thread and on two (three members split
+    /// by members, one member by rows: a batch of 7 as 3 and 4), and frozen parameters get no gradient.
     #[test]
     fn ensemble_mlp_matches_candles_own_ops() {
+        for members in [3, 1] {
+            matches_candles_own_ops(members);
+        }
+    }
+
+    fn matches_candles_own_ops(members: usize) {
         let device = Device::Cpu;
-        let (sizes, members, batch) = ([4, 6, 5, 2], 3, 7);
+        let (sizes, batch) = ([4, 6, 5, 2], 7);
         let row = EnsembleMlp::per_member(&sizes);
         let x = Var::from_tensor(
             &Tensor::from_vec(values(batch * 4, 0.3), (batch, 4), &device).unwrap(),
@@ -632,12 +730,12 @@ mod tests {
                 .as_tensor()
                 .apply_op2(params.as_tensor(), EnsembleMlp::new(&sizes, parallel))
                 .unwrap();
-            assert!(close(&ours, &expected), "forward, parallel {parallel}");
+            assert!(close(&ours, &expected), "forward, parallel {parallel}, {members} members");
             let grads = loss(&ours).backward().unwrap();
             for v in [&x, &params] {
                 assert!(
                     close(grads.get(v).unwrap(), expected_grads.get(v).unwrap()),
-                    "gradient of {:?}, parallel {parallel}",
+                    "gradient of {:?}, parallel {parallel}, {members} members",
                     v.dims()
                 );
             }
