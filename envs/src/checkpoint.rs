@@ -206,7 +206,8 @@ pub fn load_weights(dir: &Path, vars: &[(String, Var)]) -> Result<()> {
         };
         if tensor.dims() != var.dims() {
             bail!(
-                "{}: `{name}` is {:?}, the network needs {:?}",
+                "{}: `{name}` is {:?}, the network needs {:?} (saved with other network sizes, or by \
+                 an older rlx-rs whose layers are laid out differently)",
                 path.display(),
                 tensor.dims(),
                 var.dims()

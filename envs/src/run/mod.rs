@@ -70,9 +70,9 @@ pub struct RunnerArgs {
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..), allow_negative_numbers = true)]
     pub nr_test_episodes: u64,
     /// Compute threads of an update [default: one per core]: matmuls of 8M multiply-adds or more (a layer of
-    /// 256 units on a batch of 256) split over them, and critic pairs and ensembles of 64 units or more
-    /// compute their halves on two. candle's elementwise ops stay on one thread (faster at these sizes). 1 keeps the update on
-    /// one core. Not a limit on the process: `--env-threads` steps the env copies, and MuJoCo's and the
+    /// 256 units on a batch of 256) split over them; with two or more, critic pairs and ensembles of 64 units
+    /// or more compute their halves on two, and the SAC family's policy its batch's halves. candle's
+    /// elementwise ops stay on one thread (faster at these sizes). 1 keeps the update on one core. Not a limit on the process: `--env-threads` steps the env copies, and MuJoCo's and the
     /// logger's own work comes on top.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub threads: Option<u64>,
