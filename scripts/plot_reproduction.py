@@ -225,8 +225,8 @@ def main():
     # 3. Beyond the paper: every rlx-rs algorithm on Hopper-v5.
     figure, axis = plt.subplots(figsize=(7, 4))
     rows = ["| algorithm | steps | seeds | final return, mean +- std |", "|---|---|---|---|"]
-    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
-    for algo, colour in zip(["sac", "tqc", "redq", "droq", "aqe", "mpo", "ppo", "espo"], palette):
+    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive"]
+    for algo, colour in zip(["sac", "tqc", "redq", "droq", "aqe", "td3", "mpo", "ppo", "espo"], palette):
         found = curves(folder, f"beyond-{algo}-Hopper-v5")
         if found is None:
             continue

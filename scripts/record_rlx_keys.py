@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Records the algorithm keys of RL-X's eight Flax algorithms with their defaults (each
+"""Records the algorithm keys of the RL-X Flax algorithms rlx-rs implements with their defaults (each
 `rl_x/algorithms/<algorithm>/flax/default_config.py`'s `get_config`), as JSON for tests/tests/rlx_keys.rs, which
 checks the README's key table against them and against each binary's `--mode show-config`.
 Usage: RLX_REVISION=<short hash> PYTHONPATH=RLX_TREE .venv-rlx/bin/python scripts/record_rlx_keys.py \
@@ -12,7 +12,7 @@ import os
 import subprocess
 import sys
 
-ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "mpo", "ppo", "espo"]
+ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "td3", "mpo", "ppo", "espo"]
 
 
 def main():

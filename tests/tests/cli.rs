@@ -7,7 +7,7 @@ use rlx_tests::{binary, run_envs};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-const ALGORITHMS: [&str; 8] = ["sac", "tqc", "redq", "droq", "aqe", "ppo", "espo", "mpo"];
+const ALGORITHMS: [&str; 9] = ["sac", "tqc", "redq", "droq", "aqe", "td3", "ppo", "espo", "mpo"];
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rlx-cli-{name}-{}", std::process::id()));
@@ -90,7 +90,7 @@ fn every_binary_refuses_values_that_make_no_sense() {
 
 #[test]
 fn off_policy_binaries_refuse_their_contradictions() {
-    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "mpo"] {
+    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "mpo"] {
         let pendulum = |extra: &[&'static str]| [&["--env", "pendulum"][..], extra].concat();
         refused(algorithm, &pendulum(&["--batch-size", "0"]), &["--batch-size"]);
         refused(
@@ -101,6 +101,8 @@ fn off_policy_binaries_refuse_their_contradictions() {
         refused(algorithm, &["--env", "cartpole"], &["CartPole-v1", "continuous"]);
         if algorithm != "mpo" {
             refused(algorithm, &pendulum(&["--tau", "0"]), &["--tau", "above 0"]);
+        }
+        if !["mpo", "td3"].contains(&algorithm) {
             refused(
                 algorithm,
                 &pendulum(&["--log-std-min", "5"]),
@@ -123,6 +125,8 @@ fn off_policy_binaries_refuse_their_contradictions() {
         &["--env", "pendulum", "--in-target-minimization-size", "11"],
         &["--in-target-minimization-size (11)", "--ensemble-size"],
     );
+    refused("td3", &["--env", "pendulum", "--policy-delay", "0"], &["--policy-delay"]);
+    refused("td3", &["--env", "pendulum", "--smoothing-epsilon", "-0.1"], &["--smoothing-epsilon"]);
     refused("droq", &["--env", "pendulum", "--dropout-rate", "1"], &["--dropout-rate", "[0, 1)"]);
     refused(
         "aqe",
@@ -253,7 +257,7 @@ fn mode_resume_and_load_model_do_what_their_names_say() {
     refused("sac", &["--resume", latest.to_str().unwrap()], &["not a run folder", run_text]);
 
     // Another algorithm's model: named, with the binary that loads it.
-    for algorithm in ["tqc", "ppo", "mpo"] {
+    for algorithm in ["tqc", "td3", "ppo", "mpo"] {
         refused(
             algorithm,
             &["--mode", "test", "--load-model", best.to_str().unwrap()],

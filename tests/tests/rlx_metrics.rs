@@ -130,6 +130,33 @@ fn sac_family_q_value_is_the_policy_losss_q() {
     }
 }
 
+/// TD3's policy loss is -mean min_j Q_j(s, mu(s)) and `q_value/q_value` that Q (RL-X's), logged on the
+/// delayed (policy) steps only: every other logged step has a critic loss and no policy loss.
+#[test]
+fn td3_q_value_is_minus_its_policy_loss_on_policy_steps() {
+    let args = ["--env", "pendulum", "--total-timesteps", "620", "--learning-starts", "300"];
+    let per_step = ["--logging-frequency", "1", "--nr-hidden-units", "16"];
+    let evaluation = ["--evaluation-frequency", "600", "--evaluation-episodes", "1"];
+    let columns = train("td3", &[&args[..], &per_step, &evaluation].concat());
+    let (q_loss, policy_loss) = (&columns["loss/q_loss"], &columns["loss/policy_loss"]);
+    let updated: Vec<usize> = (0..q_loss.len()).filter(|&i| !q_loss[i].is_empty()).collect();
+    assert!(updated.len() >= 300, "a critic step per logged step after learning starts");
+    let with_policy: Vec<usize> =
+        updated.iter().copied().filter(|&i| !policy_loss[i].is_empty()).collect();
+    assert_eq!(with_policy.len(), updated.len() / 2, "policy delay 2");
+    assert!(with_policy.windows(2).all(|w| w[1] - w[0] == 2), "every second step");
+    for &i in &with_policy {
+        let (q, loss): (f64, f64) =
+            (columns["q_value/q_value"][i].parse().unwrap(), policy_loss[i].parse().unwrap());
+        assert!(
+            (q + loss).abs() < 1e-6 * (1.0 + q.abs()),
+            "row {i}: q_value {q}, policy_loss {loss}"
+        );
+    }
+    assert_eq!(numbers(&columns, "eval/episode_length"), [200.0], "Pendulum's 200");
+    assert_time_columns(&columns);
+}
+
 #[test]
 fn ppo_and_espo_train_without_action_clipping_and_rescaling() {
     for package in ["ppo", "espo"] {

@@ -177,6 +177,11 @@ fn tqc_stops_on_sigterm_and_resumes() {
 }
 
 #[test]
+fn td3_stops_on_sigint_and_resumes() {
+    stops_and_resumes("td3", "INT", 2000, 600, &[]);
+}
+
+#[test]
 fn redq_stops_on_sigusr1_and_resumes() {
     stops_and_resumes("redq", "USR1", 1200, 500, &[]);
 }

@@ -344,7 +344,7 @@ fn indexed_client(
     })
 }
 
-/// RL-X's asymmetric actor-critic end to end, for all eight algorithms: trained over the socket with
+/// RL-X's asymmetric actor-critic end to end, for all nine algorithms: trained over the socket with
 /// `policyObservationIndices: [0, 1]` (the critics see all three values), the saved model's test-mode
 /// actions do not change when the third value does. Trained without the indices, SAC's do: the check can
 /// fail.
@@ -356,6 +356,7 @@ fn the_policy_ignores_a_critic_only_input_over_the_socket() {
         ("redq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("droq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("aqe", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("td3", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("mpo", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("ppo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
         ("espo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
