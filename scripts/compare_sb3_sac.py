@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
-"""One SB3 SAC (or sb3-contrib TQC) training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
+"""One SB3 SAC (or sb3-contrib TQC, or SB3 TD3) training run with rlx-rs's hyperparameters, logged like rlx-rs's progress.csv.
 
 Writes a CSV with a row every LOG_EVERY env steps: `step`, `rollout/episode_return`, the mean return of the
 training episodes that ended since the previous row (empty when none did), and
 `rollout/episode_return_last_100`, SB3's 100-episode running mean: the same statistics rlx-rs logs.
-TQC (ALGO tqc) uses RL-X's defaults: 2 critics x 25 quantiles, 2 dropped per net.
-Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc]
+TQC (ALGO tqc) uses RL-X's defaults: 2 critics x 25 quantiles, 2 dropped per net. TD3 (ALGO td3) uses RL-X's
+defaults: Gaussian exploration noise 0.1 in SB3's [-1, 1] action units, target smoothing 0.2 clipped at 0.5,
+policy delay 2 (SB3's actor loss is on the first critic only; RL-X and rlx-rs take the minimum of both).
+Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc|td3]
 """
 
 import csv
@@ -44,7 +46,19 @@ def main():
     kwargs = dict(learning_rate=3e-4, buffer_size=1_000_000, learning_starts=5000, batch_size=256, tau=0.005,
                   gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto", target_entropy="auto",
                   device="cpu", seed=seed, verbose=0)
-    if algo == "tqc":
+    if algo == "td3":
+        import numpy as np
+        from stable_baselines3 import TD3
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        env = gym.make(env_id)
+        actions = env.action_space.shape[0]
+        for key in ("ent_coef", "target_entropy"):
+            kwargs.pop(key)
+        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
+                    action_noise=NormalActionNoise(np.zeros(actions), 0.1 * np.ones(actions)),
+                    policy_kwargs=dict(net_arch=[hidden, hidden]), **kwargs)
+    elif algo == "tqc":
         from sb3_contrib import TQC
 
         model = TQC("MlpPolicy", gym.make(env_id), top_quantiles_to_drop_per_net=2,

@@ -80,7 +80,7 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluating and logging.
-        training.evaluate_if_due(env.bounds.policy(|obs| agent.act_deterministic(obs)))?;
+        training.evaluate_if_due(env.action_space.policy(|obs| agent.act_deterministic(obs)))?;
         let (updates, learning_rate) =
             (training.counters.nr_updates, agent.policy_optimizer.learning_rate);
         let policy_updates = ("steps/nr_policy_updates", updates as f64);

@@ -77,7 +77,7 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluating and logging.
-        training.evaluate_if_due(env.bounds.policy(|obs| agent.act_deterministic(obs)))?;
+        training.evaluate_if_due(env.action_space.policy(|obs| agent.act_deterministic(obs)))?;
         let learning_rate = agent.policy_optimizer.learning_rate;
         training.log_if_due(&[
             ("steps/nr_updates", training.counters.nr_updates as f64),

@@ -80,7 +80,7 @@ fn train(config: &Config) -> Result<()> {
         }
 
         // Evaluating and logging.
-        training.evaluate_if_due(env.bounds.policy(|obs| agent.act_deterministic(obs)))?;
+        training.evaluate_if_due(env.action_space.policy(|obs| agent.act_deterministic(obs)))?;
         let critic_updates = training.counters.nr_updates;
         let learning_rate = agent.policy_optimizer.learning_rate;
         training.log_if_due(&[

@@ -7,7 +7,8 @@ use rlx_tests::{binary, run_envs};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-const ALGORITHMS: [&str; 9] = ["sac", "tqc", "redq", "droq", "aqe", "td3", "ppo", "espo", "mpo"];
+const ALGORITHMS: [&str; 10] =
+    ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "ppo", "espo", "mpo"];
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rlx-cli-{name}-{}", std::process::id()));
@@ -81,7 +82,8 @@ fn every_binary_refuses_values_that_make_no_sense() {
         ];
         for (args, expected) in cases {
             // Pendulum builds in milliseconds; cases about the env name their own.
-            let mut all = if args.contains(&"--env") { vec![] } else { vec!["--env", "pendulum"] };
+            let small_env = if algorithm == "dqn" { "cartpole" } else { "pendulum" };
+            let mut all = if args.contains(&"--env") { vec![] } else { vec!["--env", small_env] };
             all.extend(args.iter().copied());
             refused(algorithm, &all, &expected);
         }
@@ -126,6 +128,19 @@ fn off_policy_binaries_refuse_their_contradictions() {
         &["--in-target-minimization-size (11)", "--ensemble-size"],
     );
     refused("td3", &["--env", "pendulum", "--policy-delay", "0"], &["--policy-delay"]);
+    refused("dqn", &["--env", "cartpole", "--batch-size", "0"], &["--batch-size"]);
+    refused(
+        "dqn",
+        &["--env", "cartpole", "--buffer-size", "10", "--batch-size", "64"],
+        &["--buffer-size (10)", "--batch-size 64"],
+    );
+    refused(
+        "dqn",
+        &["--env", "cartpole", "--epsilon-start", "2"],
+        &["--epsilon-start", "from 0 to 1"],
+    );
+    refused("dqn", &["--env", "cartpole", "--update-frequency", "0"], &["--update-frequency"]);
+    refused("dqn", &["--env", "pendulum"], &["Pendulum-v1", "discrete"]);
     refused("td3", &["--env", "pendulum", "--smoothing-epsilon", "-0.1"], &["--smoothing-epsilon"]);
     refused("droq", &["--env", "pendulum", "--dropout-rate", "1"], &["--dropout-rate", "[0, 1)"]);
     refused(
@@ -257,7 +272,7 @@ fn mode_resume_and_load_model_do_what_their_names_say() {
     refused("sac", &["--resume", latest.to_str().unwrap()], &["not a run folder", run_text]);
 
     // Another algorithm's model: named, with the binary that loads it.
-    for algorithm in ["tqc", "td3", "ppo", "mpo"] {
+    for algorithm in ["tqc", "td3", "dqn", "ppo", "mpo"] {
         refused(
             algorithm,
             &["--mode", "test", "--load-model", best.to_str().unwrap()],

@@ -24,6 +24,19 @@ fn start(package: &str, runs: &Path, total: u64, extra: &[&str]) -> Child {
         "ppo" | "espo" => {
             vec!["--env", "cartpole", "--nr-steps", "256", "--nr-hidden-units", "16"]
         }
+        // DQN: discrete actions.
+        "dqn" => vec![
+            "--env",
+            "cartpole",
+            "--learning-starts",
+            "300",
+            "--nr-hidden-units",
+            "16",
+            "--batch-size",
+            "32",
+            "--logging-frequency",
+            "100",
+        ],
         _ => vec![
             "--env",
             "pendulum",
@@ -179,6 +192,11 @@ fn tqc_stops_on_sigterm_and_resumes() {
 #[test]
 fn td3_stops_on_sigint_and_resumes() {
     stops_and_resumes("td3", "INT", 2000, 600, &[]);
+}
+
+#[test]
+fn dqn_stops_on_sigterm_and_resumes() {
+    stops_and_resumes("dqn", "TERM", 2000, 600, &[]);
 }
 
 #[test]
