@@ -12,7 +12,7 @@ import os
 import subprocess
 import sys
 
-ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "mpo", "ppo", "espo"]
+ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "mpo", "ppo", "espo"]
 
 
 def main():

@@ -40,7 +40,7 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "mpo", "ppo", "espo"]
+ALGORITHMS = ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "mpo", "ppo", "espo"]
 # The exit status of a run a signal stopped after saving (envs::run::stop::STOPPED_EXIT_STATUS).
 STOPPED = 75
 # Flags the sweep sets itself: the run folder and the seed come from the spec's structure.

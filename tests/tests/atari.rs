@@ -53,7 +53,7 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
 
 #[test]
 fn mlp_algorithms_refuse_image_observations_by_name() {
-    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "mpo", "espo"] {
+    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "mpo", "espo"] {
         let output = Command::new(binary(algorithm, algorithm))
             .args(["--env", "ALE/Pong-v5", "--total-timesteps", "10", "--save-model", "false"])
             .args(["--runs-dir", runs_dir(algorithm).to_str().unwrap()])

@@ -7,8 +7,8 @@ use rlx_tests::{binary, run_envs};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-const ALGORITHMS: [&str; 10] =
-    ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "ppo", "espo", "mpo"];
+const ALGORITHMS: [&str; 11] =
+    ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "ppo", "espo", "mpo"];
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rlx-cli-{name}-{}", std::process::id()));
@@ -56,8 +56,10 @@ fn every_binary_refuses_values_that_make_no_sense() {
         let learning_rate =
             if algorithm == "mpo" { "--agent-learning-rate" } else { "--learning-rate" };
         let learning_rate_zero = format!("{learning_rate}=0");
+        let hidden_units =
+            if algorithm == "crossq" { "--critic-nr-hidden-units" } else { "--nr-hidden-units" };
         let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
-            (vec!["--nr-hidden-units", "0"], vec!["--nr-hidden-units", "0"]),
+            (vec![hidden_units, "0"], vec![hidden_units, "0"]),
             (vec!["--total-timesteps", "0"], vec!["--total-timesteps"]),
             (vec![learning_rate, "-1"], vec![learning_rate, "above 0"]),
             (vec![&learning_rate_zero], vec![learning_rate, "above 0"]),
@@ -92,7 +94,7 @@ fn every_binary_refuses_values_that_make_no_sense() {
 
 #[test]
 fn off_policy_binaries_refuse_their_contradictions() {
-    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "mpo"] {
+    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "mpo"] {
         let pendulum = |extra: &[&'static str]| [&["--env", "pendulum"][..], extra].concat();
         refused(algorithm, &pendulum(&["--batch-size", "0"]), &["--batch-size"]);
         refused(
@@ -101,7 +103,7 @@ fn off_policy_binaries_refuse_their_contradictions() {
             &["--buffer-size (10)", "--batch-size 64"],
         );
         refused(algorithm, &["--env", "cartpole"], &["CartPole-v1", "continuous"]);
-        if algorithm != "mpo" {
+        if !["mpo", "crossq"].contains(&algorithm) {
             refused(algorithm, &pendulum(&["--tau", "0"]), &["--tau", "above 0"]);
         }
         if !["mpo", "td3"].contains(&algorithm) {
@@ -128,6 +130,11 @@ fn off_policy_binaries_refuse_their_contradictions() {
         &["--in-target-minimization-size (11)", "--ensemble-size"],
     );
     refused("td3", &["--env", "pendulum", "--policy-delay", "0"], &["--policy-delay"]);
+    refused(
+        "crossq",
+        &["--env", "pendulum", "--critic-adam-b1", "1"],
+        &["--critic-adam-b1", "[0, 1)"],
+    );
     refused("dqn", &["--env", "cartpole", "--batch-size", "0"], &["--batch-size"]);
     refused(
         "dqn",

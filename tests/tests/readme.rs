@@ -86,7 +86,9 @@ fn every_readme_command_runs_as_written_with_a_small_budget() {
     // `envs trace ... --actions a.jsonl`: a file of CartPole actions to trace.
     std::fs::write(scratch.join("a.jsonl"), "[0]\n[1]\n[1]\n[0]\n").unwrap();
     let mut readmes = vec![root.join("README.md")];
-    for crate_name in ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "ppo", "espo", "mpo"] {
+    for crate_name in
+        ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "ppo", "espo", "mpo"]
+    {
         readmes.push(root.join(crate_name).join("README.md"));
     }
     // The last run folder each (crate, env) trained, for the `<run>` of the test-mode commands after it.

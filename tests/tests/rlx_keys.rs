@@ -8,8 +8,8 @@ use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::Command;
 
-const ALGORITHMS: [&str; 10] =
-    ["sac", "tqc", "redq", "droq", "aqe", "td3", "dqn", "mpo", "ppo", "espo"];
+const ALGORITHMS: [&str; 11] =
+    ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "mpo", "ppo", "espo"];
 const START: &str = "<!-- rlx-keys:start (tests/tests/rlx_keys.rs writes this table) -->";
 const END: &str = "<!-- rlx-keys:end -->";
 

@@ -24,6 +24,21 @@ fn start(package: &str, runs: &Path, total: u64, extra: &[&str]) -> Child {
         "ppo" | "espo" => {
             vec!["--env", "cartpole", "--nr-steps", "256", "--nr-hidden-units", "16"]
         }
+        // CrossQ names its two widths apart (RL-X's keys).
+        "crossq" => vec![
+            "--env",
+            "pendulum",
+            "--learning-starts",
+            "300",
+            "--critic-nr-hidden-units",
+            "16",
+            "--policy-nr-hidden-units",
+            "16",
+            "--batch-size",
+            "32",
+            "--logging-frequency",
+            "100",
+        ],
         // DQN: discrete actions.
         "dqn" => vec![
             "--env",
@@ -192,6 +207,11 @@ fn tqc_stops_on_sigterm_and_resumes() {
 #[test]
 fn td3_stops_on_sigint_and_resumes() {
     stops_and_resumes("td3", "INT", 2000, 600, &[]);
+}
+
+#[test]
+fn crossq_stops_on_sigusr1_and_resumes() {
+    stops_and_resumes("crossq", "USR1", 1500, 600, &[]);
 }
 
 #[test]

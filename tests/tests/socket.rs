@@ -357,6 +357,7 @@ fn the_policy_ignores_a_critic_only_input_over_the_socket() {
         ("droq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("aqe", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("td3", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
+        ("crossq", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("mpo", &["--learning-starts", "50", "--batch-size", "16", "--total-timesteps", "100"]),
         ("ppo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
         ("espo", &["--nr-steps", "40", "--minibatch-size", "20", "--total-timesteps", "80"]),
@@ -373,18 +374,15 @@ fn the_policy_ignores_a_critic_only_input_over_the_socket() {
         ));
         let _ = std::fs::remove_dir_all(&runs);
         let port = free_port();
-        let common = [
-            "--env",
-            "socket",
-            "--ip",
-            "127.0.0.1",
-            "--port",
-            &port.to_string(),
-            "--nr-hidden-units",
-            "8",
-        ];
+        let common = ["--env", "socket", "--ip", "127.0.0.1", "--port", &port.to_string()];
+        // CrossQ names its two widths apart (RL-X's keys).
+        let width: &[&str] = match package {
+            "crossq" => &["--critic-nr-hidden-units", "8", "--policy-nr-hidden-units", "8"],
+            _ => &["--nr-hidden-units", "8"],
+        };
         let trainer = Command::new(binary(package, package))
             .args(common)
+            .args(width)
             .args(flags)
             .args(["--runs-dir", runs.to_str().unwrap(), "--run-name", "run"])
             .stdout(Stdio::null())

@@ -10,6 +10,7 @@
 //! - [`linear`]: `y = x W + b` ([`FusedLinear`]), the [`Linear`] layer and the [`Mlp`].
 //! - [`ensemble`]: a whole critic ensemble as one op ([`EnsembleMlp`]), one layer of it ([`EnsembleLinear`]).
 //! - [`activations`]: tanh, exp and ELU with vectorised approximations; LayerNorm + tanh; dropout + LayerNorm.
+//! - [`batch_renorm`]: Batch Renormalization, CrossQ's normalisation layer (running statistics included).
 //! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames.
 //! - [`columns`]: the observation values a network takes (asymmetric actor-critics).
 //! - [`optimizer`]: [`Adam`] (optionally behind global-norm clipping), [`polyak_update`], [`copy_vars`].
@@ -18,6 +19,7 @@
 //!   learned temperature, and the on-policy Gaussian/categorical policy with its value critic.
 
 pub mod activations;
+pub mod batch_renorm;
 pub mod cnn;
 pub mod columns;
 pub mod ensemble;
@@ -27,15 +29,16 @@ pub mod optimizer;
 pub mod policies;
 
 pub use activations::{DropoutLayerNorm, Elu, Exp, LayerNormTanh, Tanh};
+pub use batch_renorm::BatchRenorm;
 pub use cnn::{NatureCnn, Torso};
 pub use columns::InputColumns;
 pub use ensemble::{Ensemble, EnsembleLinear, EnsembleMlp};
 pub use linear::{Activation, FusedLinear, Linear, Mlp};
 pub use optimizer::{copy_vars, duplicate_vars, polyak_update, Adam};
 pub use policies::{
-    sac_metrics, ActingSample, ActorCritic, CriticSteps, Evaluation, OnPolicyActions, PolicyHead,
-    SquashedGaussianPolicy, SquashedSample, StochasticPolicy, TargetEntropy, Temperature,
-    TemperatureStep, ValueCritic,
+    sac_metrics, squashed_gaussian_sample, ActingSample, ActorCritic, CriticSteps, Evaluation,
+    OnPolicyActions, PolicyHead, SquashedGaussianPolicy, SquashedSample, StochasticPolicy,
+    TargetEntropy, Temperature, TemperatureStep, ValueCritic,
 };
 
 use candle_core::{CpuStorage, Device, Layout, Storage, Tensor};

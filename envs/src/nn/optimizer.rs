@@ -143,6 +143,13 @@ impl Adam {
         }
     }
 
+    /// The same optimiser with another first-moment decay (CrossQ's 0.5: a shorter memory of past
+    /// gradients).
+    pub fn with_beta1(mut self, beta1: f64) -> Adam {
+        self.beta1 = beta1;
+        self
+    }
+
     /// The same optimiser, clipping every gradient to global L2 norm `max_norm` before the step.
     pub fn with_max_grad_norm(mut self, max_norm: f64) -> Adam {
         self.max_grad_norm = Some(max_norm);

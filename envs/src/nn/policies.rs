@@ -92,15 +92,7 @@ impl SquashedGaussianPolicy {
     /// log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2 + 1e-6)] (SAC paper, appendix C).
     pub fn sample(&self, obs: &Tensor, noise: &Tensor) -> candle_core::Result<SquashedSample> {
         let (mean, log_std) = self.gaussian(obs)?;
-        let u = (&mean + log_std.exp()?.mul(noise)?)?;
-        let action = u.tanh()?;
-        // log N(u; mean, std) = -noise^2 / 2 - log std - log(2 pi) / 2
-        let gaussian_log_prob =
-            ((noise.sqr()? * -0.5)? - &log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
-        // log(1 - a^2 + 1e-6), the tanh's change of variables (1e-6 keeps it finite at |a| = 1)
-        let squash_correction = action.sqr()?.affine(-1.0, 1.0 + 1e-6)?.log()?;
-        let log_prob = (gaussian_log_prob - squash_correction)?.sum(D::Minus1)?;
-        Ok(SquashedSample { action, log_prob })
+        squashed_gaussian_sample(&mean, &log_std, noise)
     }
 
     /// A fresh sample for each row of `obs` (rows, obs_dim): noise drawn here, from `rng`.
@@ -132,6 +124,24 @@ impl SquashedGaussianPolicy {
     pub fn vars(&self) -> Vec<Var> {
         self.net.vars()
     }
+}
+
+/// The reparameterised tanh-squashed Gaussian sample of [`SquashedGaussianPolicy::sample`] for given
+/// `mean`, (clipped) `log_std` and standard normal `noise`, each (batch, action_dim): u = mean + std * noise,
+/// action = tanh(u), log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2 + 1e-6)].
+pub fn squashed_gaussian_sample(
+    mean: &Tensor,
+    log_std: &Tensor,
+    noise: &Tensor,
+) -> candle_core::Result<SquashedSample> {
+    let u = (mean + log_std.exp()?.mul(noise)?)?;
+    let action = u.tanh()?;
+    // log N(u; mean, std) = -noise^2 / 2 - log std - log(2 pi) / 2
+    let gaussian_log_prob = ((noise.sqr()? * -0.5)? - log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
+    // log(1 - a^2 + 1e-6), the tanh's change of variables (1e-6 keeps it finite at |a| = 1)
+    let squash_correction = action.sqr()?.affine(-1.0, 1.0 + 1e-6)?.log()?;
+    let log_prob = (gaussian_log_prob - squash_correction)?.sum(D::Minus1)?;
+    Ok(SquashedSample { action, log_prob })
 }
 
 /// The entropy SAC's temperature steers towards: `auto` (-|A|, as SAC's authors tune it) or a fixed value.

@@ -54,6 +54,15 @@ pub fn dropout_rate(text: &str) -> Result<f64, String> {
     }
 }
 
+/// A decay rate in [0, 1) (Adam's beta1: at 1 its moment would never move and its bias correction divide
+/// by zero).
+pub fn decay_rate(text: &str) -> Result<f64, String> {
+    match number(text)? {
+        value if (0.0..1.0).contains(&value) => Ok(value),
+        _ => Err(format!("expected a decay rate in [0, 1), got {text}")),
+    }
+}
+
 /// A period in env steps, or -1 for never (RL-X's `evaluation_frequency`).
 pub fn period_or_never(text: &str) -> Result<i64, String> {
     match text.parse::<i64>() {
