@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""SB3's TD3 (RL-X's TD3 defaults) or DQN (rlx-rs's CartPole test configuration), timed over the training
+phase only: STEPS env steps that start 200 steps after the random warm-up. Prints one JSON object.
+Usage: .venv-bench/bin/python scripts/bench_sb3_td3_dqn.py td3|dqn ENV THREADS STEPS
+"""
+
+import json
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import DQN, TD3
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import NormalActionNoise
+
+ALGO, ENV, THREADS, STEPS = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+LEARNING_STARTS = {"td3": 5000, "dqn": 1000}[ALGO]
+START = LEARNING_STARTS + 200
+
+
+class TrainingPhaseTimer(BaseCallback):
+    def __init__(self):
+        super().__init__()
+        self.started = self.seconds = None
+
+    def _on_step(self):
+        if self.num_timesteps == START:
+            self.started = time.perf_counter()
+        if self.num_timesteps == START + STEPS:
+            self.seconds = time.perf_counter() - self.started
+            return False
+        return True
+
+
+def main():
+    torch.set_num_threads(THREADS)
+    env = gym.make(ENV)
+    if ALGO == "td3":
+        actions = env.action_space.shape[0]
+        model = TD3("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000, learning_starts=LEARNING_STARTS,
+                    batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, policy_delay=2,
+                    action_noise=NormalActionNoise(np.zeros(actions), 0.1 * np.ones(actions)),
+                    policy_kwargs=dict(net_arch=[256, 256]), device="cpu", seed=1, verbose=0)
+    else:
+        model = DQN("MlpPolicy", env, learning_rate=1e-3, buffer_size=100_000, learning_starts=LEARNING_STARTS,
+                    batch_size=64, train_freq=2, gradient_steps=1, target_update_interval=256,
+                    exploration_final_eps=0.01, policy_kwargs=dict(net_arch=[256, 256]), device="cpu", seed=1,
+                    verbose=0)
+    timer = TrainingPhaseTimer()
+    model.learn(total_timesteps=START + STEPS + 1, callback=timer)
+    print(json.dumps({"algo": ALGO, "env": ENV, "threads": THREADS, "steps": STEPS,
+                      "steps_per_second": STEPS / timer.seconds, "sb3": stable_baselines3.__version__,
+                      "torch": torch.__version__}))
+
+
+if __name__ == "__main__":
+    main()
