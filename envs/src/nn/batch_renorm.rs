@@ -70,8 +70,8 @@ impl BatchRenorm {
     /// Training mode, (batch, features): the batch's statistics (renormalised once warmed up), in the
     /// graph; the running statistics take one step towards the batch's.
     pub fn forward_train(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = x.mean_keepdim(0)?;
-        let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
+        let mean = batch_mean(x)?;
+        let var = batch_mean(&x.broadcast_sub(&mean)?.sqr()?)?;
         let steps = self.steps.as_tensor().to_vec1::<f32>()?[0] as u64;
         let (norm_mean, norm_var) = if steps >= self.warmup_steps {
             let running_std = (self.running_var.as_tensor() + EPSILON)?.sqrt()?;
@@ -108,6 +108,14 @@ impl BatchRenorm {
             false => self.forward_eval(x),
         }
     }
+}
+
+/// The mean over the batch (rows) of (batch, features), (1, features), as a matmul with a row of 1/batch:
+/// it runs on gemm's kernels, where candle reduces a leading dimension on its generic strided path.
+fn batch_mean(x: &Tensor) -> candle_core::Result<Tensor> {
+    let rows = x.dim(0)?;
+    let weights = Tensor::full(1.0 / rows as f32, (1, rows), x.device())?;
+    weights.matmul(x)
 }
 
 #[cfg(test)]
