@@ -1,51 +1,56 @@
 //! The Nature-DQN convolutional torso for stacked Atari frames (Mnih et al. 2015), with orthogonal init as
 //! CleanRL's and SB3's Atari PPO use, and [`Torso`]: an MLP for vector observations or this CNN for images.
 
+use super::conv::{ConvRelu, ConvShape, ImageLayout};
 use super::{init, Activation, Linear, Mlp};
 use candle_core::{Device, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 
-/// A convolution with a bias, `stride` in both directions and no padding.
+/// A convolution with a bias and a ReLU, `stride` in both directions and no padding ([`ConvRelu`]).
 pub struct Conv {
+    /// PyTorch's layout: (filters, channels, kernel, kernel).
     pub weight: Var,
+    /// (1, filters, 1, 1), as candle's and PyTorch's broadcast bias.
     pub bias: Var,
-    stride: usize,
+    shape: ConvShape,
 }
 
 impl Conv {
     /// Orthogonal kernels (the (out, in x k x k) matrix) times `gain`, zero biases.
-    fn orthogonal(
-        inputs: usize,
-        outputs: usize,
-        (kernel, stride): (usize, usize),
-        gain: f64,
-        rng: &mut ChaCha8Rng,
-    ) -> candle_core::Result<Conv> {
+    fn orthogonal(shape: ConvShape, gain: f64, rng: &mut ChaCha8Rng) -> candle_core::Result<Conv> {
         let device = Device::Cpu;
-        crate::nn::linear::check_layer_fits(inputs * kernel * kernel, outputs)?;
-        let weight = init::orthogonal_matrix(outputs, inputs * kernel * kernel, gain, rng);
+        let ConvShape { channels, filters, kernel, .. } = shape;
+        crate::nn::linear::check_layer_fits(channels * kernel * kernel, filters)?;
+        let weight = init::orthogonal_matrix(filters, channels * kernel * kernel, gain, rng);
         Ok(Conv {
             weight: Var::from_tensor(&Tensor::from_vec(
                 weight,
-                (outputs, inputs, kernel, kernel),
+                (filters, channels, kernel, kernel),
                 &device,
             )?)?,
             bias: Var::from_tensor(&Tensor::zeros(
-                (1, outputs, 1, 1),
+                (1, filters, 1, 1),
                 candle_core::DType::F32,
                 &device,
             )?)?,
-            stride,
+            shape,
         })
     }
 
-    fn apply(&self, x: &Tensor, frozen: bool) -> candle_core::Result<Tensor> {
+    /// `relu(conv(scale * x) + b)` of rows of flat images in `layout`; rows of channels-last images out.
+    fn apply(
+        &self,
+        x: &Tensor,
+        (layout, scale): (ImageLayout, f32),
+        frozen: bool,
+    ) -> candle_core::Result<Tensor> {
         let (weight, bias) = (self.weight.as_tensor(), self.bias.as_tensor());
         let (weight, bias) = match frozen {
             true => (weight.detach(), bias.detach()),
             false => (weight.clone(), bias.clone()),
         };
-        x.conv2d(&weight, 0, self.stride, 1, 1)?.broadcast_add(&bias)
+        let op = ConvRelu { shape: self.shape, input_layout: layout, input_scale: scale };
+        x.contiguous()?.apply_op3(&weight, &bias, op)
     }
 }
 
@@ -55,11 +60,11 @@ pub struct NatureCnn {
     pub convs: Vec<Conv>,
     pub hidden: Linear,
     pub output: Linear,
-    /// (channels, height, width) of an observation.
-    shape: [usize; 3],
 }
 
 impl NatureCnn {
+    /// The torso for frames of (channels, height, width); an error when they are smaller than its 36x36
+    /// minimum.
     pub fn new(
         [channels, height, width]: [usize; 3],
         outputs: usize,
@@ -67,33 +72,43 @@ impl NatureCnn {
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<NatureCnn> {
         let sqrt2 = std::f64::consts::SQRT_2;
-        let out_size = |size: usize| ((size - 8) / 4 + 1 - 4) / 2 + 1 - 2;
-        let flat = 64 * out_size(height) * out_size(width);
+        let mut shapes = Vec::new();
+        let (mut channels, mut height, mut width) = (channels, height, width);
+        for (filters, kernel, stride) in [(32, 8, 4), (64, 4, 2), (64, 3, 1)] {
+            let shape = ConvShape { channels, height, width, filters, kernel, stride };
+            (height, width) = shape.output_size().map_err(|e| {
+                candle_core::Error::Msg(format!(
+                    "the Nature CNN needs frames of at least 36x36: {e}"
+                ))
+            })?;
+            channels = filters;
+            shapes.push(shape);
+        }
+        let mut convs = Vec::new();
+        for shape in shapes {
+            convs.push(Conv::orthogonal(shape, sqrt2, rng)?);
+        }
         Ok(NatureCnn {
-            convs: vec![
-                Conv::orthogonal(channels, 32, (8, 4), sqrt2, rng)?,
-                Conv::orthogonal(32, 64, (4, 2), sqrt2, rng)?,
-                Conv::orthogonal(64, 64, (3, 1), sqrt2, rng)?,
-            ],
-            hidden: Linear::orthogonal(flat, 512, sqrt2, rng)?,
+            convs,
+            hidden: Linear::orthogonal(channels * height * width, 512, sqrt2, rng)?,
             output: Linear::orthogonal(512, outputs, output_gain, rng)?,
-            shape: [channels, height, width],
         })
     }
 
     /// Rows of flat (channels x height x width) frames to outputs.
     pub fn apply(&self, x: &Tensor, frozen: bool) -> candle_core::Result<Tensor> {
         let rows = x.dim(0)?;
-        let [c, h, w] = self.shape;
-        let mut y = (x.reshape((rows, c, h, w))? / 255.0)?;
-        for conv in &self.convs {
-            y = conv.apply(&y, frozen)?.relu()?;
+        let mut y = self.convs[0].apply(x, (ImageLayout::ChannelsFirst, 1.0 / 255.0), frozen)?;
+        for conv in &self.convs[1..] {
+            y = conv.apply(&y, (ImageLayout::ChannelsLast, 1.0), frozen)?;
         }
-        let y = y.flatten_from(1)?.contiguous()?;
+        // The hidden layer's weights are in PyTorch's flatten order, channels first: transpose the last
+        // layer's channels-last output (3136 values a frame, a small copy).
+        let filters = self.convs[self.convs.len() - 1].shape.filters;
+        let y = y.reshape((rows, (), filters))?.transpose(1, 2)?.contiguous()?.flatten_from(1)?;
         let y = self.hidden.apply(&y, frozen)?.relu()?;
         self.output.apply(&y, frozen)
     }
-
     pub fn vars(&self) -> Vec<Var> {
         let mut vars: Vec<Var> =
             self.convs.iter().flat_map(|c| [c.weight.clone(), c.bias.clone()]).collect();
@@ -148,5 +163,63 @@ impl Torso {
             Torso::Mlp(mlp) => mlp.vars(),
             Torso::Cnn(cnn) => cnn.vars(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::testing::close;
+    use rand::{Rng, SeedableRng};
+
+    /// The whole torso against candle's own conv2d, bias, ReLU and PyTorch's channels-first flatten, on
+    /// two raw frames: outputs and the gradients of the first conv's and the hidden layer's weights.
+    #[test]
+    fn nature_cnn_matches_candle_ops() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let shape = [4, 44, 52];
+        let cnn = NatureCnn::new(shape, 3, 1.0, &mut rng).unwrap();
+        // Non-zero biases, so their broadcast is checked too.
+        for conv in &cnn.convs {
+            let filters = conv.bias.dim(1).unwrap();
+            let bias: Vec<f32> = (0..filters).map(|i| 0.05 * (i as f32).sin()).collect();
+            conv.bias
+                .set(&Tensor::from_vec(bias, (1, filters, 1, 1), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+        let pixels: Vec<f32> =
+            (0..2 * 4 * 44 * 52).map(|_| rng.random_range(0..256) as f32).collect();
+        let frames = Tensor::from_vec(pixels, (2, 4 * 44 * 52), &Device::Cpu).unwrap();
+        let out = cnn.apply(&frames, false).unwrap();
+
+        let mut y = (frames.reshape((2, 4, 44, 52)).unwrap() / 255.0).unwrap();
+        for conv in &cnn.convs {
+            let z = y.conv2d(conv.weight.as_tensor(), 0, conv.shape.stride, 1, 1).unwrap();
+            y = z.broadcast_add(conv.bias.as_tensor()).unwrap().relu().unwrap();
+        }
+        let y = y.flatten_from(1).unwrap();
+        let hidden = y.matmul(cnn.hidden.weight.as_tensor()).unwrap();
+        let hidden = hidden.broadcast_add(cnn.hidden.bias.as_tensor()).unwrap().relu().unwrap();
+        let expected = hidden
+            .matmul(cnn.output.weight.as_tensor())
+            .unwrap()
+            .broadcast_add(cnn.output.bias.as_tensor())
+            .unwrap();
+        assert!(close(&out, &expected, 1e-4), "{out} vs {expected}");
+
+        let probe = Tensor::new(&[[1.0f32, -2.0, 0.5], [0.3, 0.7, -1.1]], &Device::Cpu).unwrap();
+        let grads = (&out * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let expected_grads = (&expected * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for var in [&cnn.convs[0].weight, &cnn.convs[2].bias, &cnn.hidden.weight] {
+            let (ours, theirs) = (grads.get(var).unwrap(), expected_grads.get(var).unwrap());
+            assert!(close(ours, theirs, 1e-4), "{var:?}");
+        }
+    }
+
+    #[test]
+    fn frames_smaller_than_36_pixels_are_refused() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let error = NatureCnn::new([4, 35, 84], 3, 1.0, &mut rng).err().unwrap().to_string();
+        assert!(error.contains("at least 36x36"), "{error}");
     }
 }

@@ -11,7 +11,8 @@
 //! - [`ensemble`]: a whole critic ensemble as one op ([`EnsembleMlp`]), one layer of it ([`EnsembleLinear`]).
 //! - [`activations`]: tanh, exp and ELU with vectorised approximations; LayerNorm + tanh; dropout + LayerNorm.
 //! - [`batch_renorm`]: Batch Renormalization, CrossQ's normalisation layer (running statistics included).
-//! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames.
+//! - [`conv`]: a convolution + bias + ReLU as one op on gemm (im2col), channels-last activations.
+//! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames, made of those convolutions.
 //! - [`columns`]: the observation values a network takes (asymmetric actor-critics).
 //! - [`optimizer`]: [`Adam`] (optionally behind global-norm clipping), [`polyak_update`], [`copy_vars`].
 //! - [`init`]: PyTorch's default uniform init, orthogonal matrices, variance scaling.
@@ -22,6 +23,7 @@ pub mod activations;
 pub mod batch_renorm;
 pub mod cnn;
 pub mod columns;
+pub mod conv;
 pub mod ensemble;
 pub mod init;
 pub mod linear;
@@ -117,6 +119,20 @@ pub fn on_two_threads<A: Send, B: Send>(
     }
 }
 
+/// Runs `first` and `second`, side by side on two threads when the update has two ([`set_matmul_threads`])
+/// and is not already inside a split, else one after the other on this thread. For two independent halves
+/// of an update (a policy's step and a critic's): each then runs on one core, with no synchronisation inside
+/// it, and the values do not depend on the thread count.
+pub fn side_by_side<A: Send, B: Send>(
+    first: impl FnOnce() -> A + Send,
+    second: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    match update_has_two_threads() {
+        true => on_two_threads(first, second),
+        false => (first(), second()),
+    }
+}
+
 /// Runs `f` with this thread marked as one of a two-way split.
 fn in_two_way_split<R>(f: impl FnOnce() -> R) -> R {
     let before = IN_TWO_WAY_SPLIT.with(|flag| flag.replace(true));
@@ -203,7 +219,29 @@ pub(crate) fn matmul(
     rhs_strides: (isize, isize),
 ) {
     let pool = matmul_pool(shape.0 * shape.1 * shape.2);
-    matmul_on(pool, shape, dst, accumulate, (lhs, lhs_strides), (rhs, rhs_strides))
+    matmul_on(pool, shape, dst, accumulate, 1.0, (lhs, lhs_strides), (rhs, rhs_strides))
+}
+
+/// [`matmul`] of `scale * lhs * rhs`, always on the caller's thread (the convolutions split their images
+/// over the threads themselves: gemm's own split of their tall, narrow shapes measured slower than one core).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_scaled(
+    shape: (usize, usize, usize),
+    dst: &mut [f32],
+    accumulate: bool,
+    scale: f32,
+    lhs: &[f32],
+    lhs_strides: (isize, isize),
+    rhs: &[f32],
+    rhs_strides: (isize, isize),
+) {
+    matmul_on(None, shape, dst, accumulate, scale, (lhs, lhs_strides), (rhs, rhs_strides))
+}
+
+/// Whether an op's own two-way split (its halves on two threads) runs on two threads: the update has two
+/// and is not already inside a split.
+pub(crate) fn update_has_two_threads() -> bool {
+    MATMUL_THREADS.load(Ordering::Relaxed) >= 2 && !IN_TWO_WAY_SPLIT.with(Cell::get)
 }
 
 /// [`matmul`] on `pool`'s threads, or on the caller's with `None`.
@@ -212,6 +250,7 @@ fn matmul_on(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     accumulate: bool,
+    scale: f32,
     (lhs, (lhs_rs, lhs_cs)): (&[f32], (isize, isize)),
     (rhs, (rhs_rs, rhs_cs)): (&[f32], (isize, isize)),
 ) {
@@ -241,7 +280,7 @@ fn matmul_on(
                 rhs_cs,
                 rhs_rs,
                 1.0,
-                1.0,
+                scale,
                 false,
                 false,
                 false,
@@ -277,6 +316,7 @@ mod tests {
                     (m, n, k),
                     dst,
                     true,
+                    1.0,
                     (&lhs, (1, m as isize)),
                     (&rhs, (n as isize, 1)),
                 )

@@ -614,8 +614,16 @@ impl ActorCritic {
     /// Samples one action per row of `observations` (one forward pass for all copies), with its
     /// log-probability and the critic's value.
     pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
-        let sample = self.policy.act(observations, self.obs_dim, rng)?;
-        let values = self.values(observations)?;
+        // Two CNN passes (tens of millions of multiply-adds each) run side by side on the update's two
+        // threads; an MLP's pass is shorter than handing it to another thread.
+        let (sample, values) = match (&self.policy.net, super::update_has_two_threads()) {
+            (Torso::Cnn(_), true) => super::on_two_threads(
+                || self.policy.act(observations, self.obs_dim, rng),
+                || self.values(observations),
+            ),
+            _ => (self.policy.act(observations, self.obs_dim, rng), self.values(observations)),
+        };
+        let (sample, values) = (sample?, values?);
         Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
     }
 

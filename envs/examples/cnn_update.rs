@@ -1,0 +1,72 @@
+//! PPO's Atari update on the Nature CNN, timed without an env: the rlx-rs side of
+//! `scripts/bench_torch_cnn.py` (same shapes, same steps). A policy and a critic torso (4 actions), each
+//! with Adam behind global-norm clipping, on minibatches of 256 random 4x84x84 frames: one minibatch step is
+//! a policy loss through the categorical head and a value loss, each minimised. Acting is one sampled
+//! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass.
+//!
+//! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS]`
+
+use envs::nn::{batch, ActorCritic};
+use envs::ObservationIndices;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+// As in the algorithm binaries.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let threads: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(2);
+    let steps: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(16);
+    envs::run::set_threads(Some(threads));
+    let (image, actions, minibatch) = ([4, 84, 84], 4, 256);
+    let obs_dim = image.iter().product::<usize>();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let indices = ObservationIndices::default();
+    let mut agent = ActorCritic::new(
+        (obs_dim, Some(image), &indices),
+        (actions, true),
+        (64, 1.0),
+        (2.5e-4, 0.5),
+        &mut rng,
+    )?;
+    let frames: Vec<f32> =
+        (0..minibatch * obs_dim).map(|_| rng.random_range(0..256) as f32).collect();
+    let taken: Vec<f32> = (0..minibatch)
+        .flat_map(|i| (0..actions).map(move |a| f32::from(u8::from(a == i % actions))))
+        .collect();
+    let advantages: Vec<f32> = (0..minibatch).map(|_| rng.random_range(-1.0..1.0)).collect();
+
+    let minibatch_step = |agent: &mut ActorCritic| -> anyhow::Result<()> {
+        let obs = batch(&frames, obs_dim)?;
+        let evaluation = agent.policy.evaluate(&obs, &batch(&taken, actions)?)?;
+        let advantages = candle_core::Tensor::from_slice(&advantages, minibatch, obs.device())?;
+        let policy_loss = ((evaluation.log_prob * advantages)?.mean_all()?.neg()?
+            - (evaluation.entropy.mean_all()? * 0.01)?)?;
+        agent.policy_optimizer.minimize(&policy_loss)?;
+        let value_loss = (agent.critic.forward(&obs)?.sqr()?.mean_all()? * 0.5)?;
+        agent.critic_optimizer.minimize(&value_loss)?;
+        Ok(())
+    };
+    let acting_frames = &frames[..8 * obs_dim];
+    for _ in 0..2 {
+        minibatch_step(&mut agent)?;
+        agent.act(acting_frames, &mut rng)?;
+    }
+    let started = Instant::now();
+    for _ in 0..steps {
+        minibatch_step(&mut agent)?;
+    }
+    let step_seconds = started.elapsed().as_secs_f64() / steps as f64;
+    let started = Instant::now();
+    for _ in 0..128 {
+        agent.act(acting_frames, &mut rng)?;
+    }
+    let acting_seconds = started.elapsed().as_secs_f64() / 128.0;
+    println!(
+        "{{\"threads\": {threads}, \"minibatch_step_seconds\": {step_seconds:.4}, \"acting_pass_seconds\": {acting_seconds:.5}}}"
+    );
+    Ok(())
+}

@@ -1,0 +1,663 @@
+//! A convolution layer (no padding, equal strides) with its bias and ReLU as one candle custom op, forward
+//! and backward written against gemm: the Nature CNN's three layers, for ppo's and dqn's Atari torsos.
+//!
+//! candle's CPU conv2d, and its backward pass above all, made an Atari PPO update ~26x slower than
+//! PyTorch's. Here each layer is im2col + one gemm per chunk of images: the patches under every output
+//! position become the rows of a matrix (`cols`, one row per position, one column per weight of a filter),
+//! and `y = relu(scale * cols W^T + b)`. The backward pass recomputes the patches rather than keeping a
+//! ~100 MB matrix per layer alive between the passes: `dW = scale * dz^T cols`, `db = column sums of dz`
+//! and, only where the input tracks a gradient (not for the frames themselves), `dx = col2im(scale * dz W)`,
+//! with `dz` the output gradient masked by the ReLU.
+//!
+//! Activations are channels-last (each position's channels adjacent), so a patch row is `kernel` contiguous
+//! copies of `kernel x channels` values; the first layer reads the env's channels-first frames, and `scale`
+//! folds the frames' /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
+//! (checkpoints, orthogonal init); for a channels-last input they are reordered per call, a few thousand
+//! values. A batch's images split into two halves, each on its own thread when the update has two; the split
+//! and the chunks do not depend on the thread count, so one thread gives the same bits as two.
+
+use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+
+/// How an image's values are ordered: (channels, height, width), as envs give frames, or (height, width,
+/// channels), as the layers here pass activations on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageLayout {
+    ChannelsFirst,
+    ChannelsLast,
+}
+
+/// The geometry of one convolution: its input image and its filters.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub channels: usize,
+    pub height: usize,
+    pub width: usize,
+    pub filters: usize,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+impl ConvShape {
+    /// Output rows and columns, or an error when the image is smaller than the kernel.
+    pub fn output_size(&self) -> candle_core::Result<(usize, usize)> {
+        if self.height < self.kernel || self.width < self.kernel || self.stride == 0 {
+            candle_core::bail!(
+                "a {k}x{k} convolution with stride {s} does not fit an image of {h}x{w}",
+                k = self.kernel,
+                s = self.stride,
+                h = self.height,
+                w = self.width
+            );
+        }
+        Ok((
+            (self.height - self.kernel) / self.stride + 1,
+            (self.width - self.kernel) / self.stride + 1,
+        ))
+    }
+
+    /// Values of one input image.
+    pub fn input_len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+
+    /// Values of one output image (channels-last).
+    pub fn output_len(&self) -> usize {
+        let (rows, cols) = self.output_size().unwrap_or((0, 0));
+        rows * cols * self.filters
+    }
+
+    /// Weights of one filter: the columns of a patch row.
+    fn patch_len(&self) -> usize {
+        self.channels * self.kernel * self.kernel
+    }
+
+    fn positions(&self) -> usize {
+        let (rows, cols) = self.output_size().unwrap_or((0, 0));
+        rows * cols
+    }
+
+    /// Images per gemm: as many as keep a chunk's patch matrix near 1 MB, the size of a core's L2 cache
+    /// here, so im2col's writes are still cached when gemm reads them (measured against 0.5, 2 and 4 MB and
+    /// whole-batch gemms: BENCHMARKS.md).
+    fn chunk_images(&self) -> usize {
+        const CHUNK_VALUES: usize = 1 << 18;
+        (CHUNK_VALUES / (self.positions() * self.patch_len()).max(1)).max(1)
+    }
+}
+
+/// `relu(scale * conv(x, W) + b)` for rows of flat images in `input_layout`, channels-last rows out.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvRelu {
+    pub shape: ConvShape,
+    pub input_layout: ImageLayout,
+    /// Multiplies the input (1/255 for raw frames).
+    pub input_scale: f32,
+}
+
+impl ConvRelu {
+    /// The (filters, patch) weight matrix whose columns follow the patch rows' order.
+    fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
+        let ConvShape { channels, filters, kernel, .. } = self.shape;
+        match self.input_layout {
+            ImageLayout::ChannelsFirst => w.to_vec(),
+            ImageLayout::ChannelsLast => {
+                // (filters, channels, ky, kx) -> (filters, ky, kx, channels)
+                let mut reordered = vec![0.0; w.len()];
+                let per_filter = self.shape.patch_len();
+                for f in 0..filters {
+                    for c in 0..channels {
+                        for k in 0..kernel * kernel {
+                            reordered[f * per_filter + k * channels + c] =
+                                w[f * per_filter + c * kernel * kernel + k];
+                        }
+                    }
+                }
+                reordered
+            }
+        }
+    }
+
+    /// A weight gradient in the patch rows' order back to PyTorch's layout.
+    fn weight_layout(&self, matrix: Vec<f32>) -> Vec<f32> {
+        let ConvShape { channels, filters, kernel, .. } = self.shape;
+        match self.input_layout {
+            ImageLayout::ChannelsFirst => matrix,
+            ImageLayout::ChannelsLast => {
+                let mut w = vec![0.0; matrix.len()];
+                let per_filter = self.shape.patch_len();
+                for f in 0..filters {
+                    for c in 0..channels {
+                        for k in 0..kernel * kernel {
+                            w[f * per_filter + c * kernel * kernel + k] =
+                                matrix[f * per_filter + k * channels + c];
+                        }
+                    }
+                }
+                w
+            }
+        }
+    }
+
+    /// The patch rows of `images` (whole images, one after another) into `cols`.
+    fn im2col(&self, images: &[f32], cols: &mut [f32]) {
+        let ConvShape { channels, height, width, kernel, stride, .. } = self.shape;
+        let (out_h, out_w) = self.shape.output_size().unwrap_or((0, 0));
+        let patch = self.shape.patch_len();
+        let per_image = out_h * out_w * patch;
+        for (image, image_cols) in
+            images.chunks_exact(self.shape.input_len()).zip(cols.chunks_exact_mut(per_image))
+        {
+            match self.input_layout {
+                ImageLayout::ChannelsFirst => {
+                    // Row by input row: one kernel-wide window of it per output column.
+                    for oy in 0..out_h {
+                        let out_row = &mut image_cols[oy * out_w * patch..][..out_w * patch];
+                        for c in 0..channels {
+                            for ky in 0..kernel {
+                                let from = (c * height + oy * stride + ky) * width;
+                                let input_row = &image[from..from + width];
+                                let column = (c * kernel + ky) * kernel;
+                                for (ox, row) in out_row.chunks_exact_mut(patch).enumerate() {
+                                    copy_span(
+                                        &mut row[column..column + kernel],
+                                        &input_row[ox * stride..ox * stride + kernel],
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+                ImageLayout::ChannelsLast => {
+                    let span = kernel * channels;
+                    for (position, row) in image_cols.chunks_exact_mut(patch).enumerate() {
+                        let (y, x) = (position / out_w * stride, position % out_w * stride);
+                        for ky in 0..kernel {
+                            let from = ((y + ky) * width + x) * channels;
+                            row[ky * span..][..span].copy_from_slice(&image[from..from + span]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the patch-row gradients `dcols` back onto the pixels they were read from (the transpose of
+    /// [`Self::im2col`]).
+    fn col2im(&self, dcols: &[f32], dimages: &mut [f32]) {
+        let ConvShape { channels, height, width, kernel, stride, .. } = self.shape;
+        let (out_h, out_w) = self.shape.output_size().unwrap_or((0, 0));
+        let patch = self.shape.patch_len();
+        let per_image = out_h * out_w * patch;
+        for (dimage, image_dcols) in
+            dimages.chunks_exact_mut(self.shape.input_len()).zip(dcols.chunks_exact(per_image))
+        {
+            for (position, row) in image_dcols.chunks_exact(patch).enumerate() {
+                let (y, x) = (position / out_w * stride, position % out_w * stride);
+                let add = |to: &mut [f32], from: &[f32]| {
+                    to.iter_mut().zip(from).for_each(|(t, f)| *t += f)
+                };
+                match self.input_layout {
+                    ImageLayout::ChannelsFirst => {
+                        for c in 0..channels {
+                            for ky in 0..kernel {
+                                let to = (c * height + y + ky) * width + x;
+                                add(
+                                    &mut dimage[to..to + kernel],
+                                    &row[(c * kernel + ky) * kernel..][..kernel],
+                                );
+                            }
+                        }
+                    }
+                    ImageLayout::ChannelsLast => {
+                        let span = kernel * channels;
+                        for ky in 0..kernel {
+                            let to = ((y + ky) * width + x) * channels;
+                            add(&mut dimage[to..to + span], &row[ky * span..][..span]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The forward pass of whole images into their output rows, chunk by chunk.
+    fn forward_images(&self, images: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+        let filters = self.shape.filters;
+        let patch = self.shape.patch_len();
+        let chunk = self.shape.chunk_images();
+        let positions = self.shape.positions();
+        let mut cols = scratch(0, chunk * positions * patch);
+        for (chunk_images, chunk_out) in images
+            .chunks(chunk * self.shape.input_len())
+            .zip(out.chunks_mut(chunk * self.shape.output_len()))
+        {
+            let rows = chunk_out.len() / filters;
+            let cols = &mut cols[..rows * patch];
+            self.im2col(chunk_images, cols);
+            for row in chunk_out.chunks_exact_mut(filters) {
+                row.copy_from_slice(bias);
+            }
+            // out (rows x filters) += scale * cols (rows x patch) W^T (patch x filters)
+            super::matmul_scaled(
+                (rows, filters, patch),
+                chunk_out,
+                true,
+                self.input_scale,
+                cols,
+                (patch as isize, 1),
+                weights,
+                (1, patch as isize),
+            );
+            chunk_out.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+        give_back(0, cols);
+    }
+
+    /// The backward pass over whole images: adds their weight and bias gradients to `dw` and `db`, and
+    /// writes their input gradients to `dimages` when it is given. `dz` is the ReLU-masked output gradient.
+    fn backward_images(
+        &self,
+        images: &[f32],
+        weights: &[f32],
+        dz: &[f32],
+        (dw, db): (&mut [f32], &mut [f32]),
+        mut dimages: Option<&mut [f32]>,
+    ) {
+        let filters = self.shape.filters;
+        let patch = self.shape.patch_len();
+        let chunk = self.shape.chunk_images();
+        let positions = self.shape.positions();
+        let mut cols = scratch(0, chunk * positions * patch);
+        let mut dcols = scratch(1, if dimages.is_some() { chunk * positions * patch } else { 0 });
+        for (index, (chunk_images, chunk_dz)) in images
+            .chunks(chunk * self.shape.input_len())
+            .zip(dz.chunks(chunk * self.shape.output_len()))
+            .enumerate()
+        {
+            let rows = chunk_dz.len() / filters;
+            for row in chunk_dz.chunks_exact(filters) {
+                db.iter_mut().zip(row).for_each(|(sum, g)| *sum += g);
+            }
+            let cols = &mut cols[..rows * patch];
+            self.im2col(chunk_images, cols);
+            // dW (filters x patch) += scale * dz^T (filters x rows) cols (rows x patch)
+            super::matmul_scaled(
+                (filters, patch, rows),
+                dw,
+                true,
+                self.input_scale,
+                chunk_dz,
+                (1, filters as isize),
+                cols,
+                (patch as isize, 1),
+            );
+            if let Some(dimages) = dimages.as_deref_mut() {
+                let dcols = &mut dcols[..rows * patch];
+                // dcols (rows x patch) = scale * dz (rows x filters) W (filters x patch)
+                super::matmul_scaled(
+                    (rows, patch, filters),
+                    dcols,
+                    false,
+                    self.input_scale,
+                    chunk_dz,
+                    (filters as isize, 1),
+                    weights,
+                    (patch as isize, 1),
+                );
+                let per_chunk = chunk * self.shape.input_len();
+                let start = index * per_chunk;
+                let dchunk = &mut dimages[start..start + chunk_images.len()];
+                self.col2im(dcols, dchunk);
+            }
+        }
+        give_back(0, cols);
+        give_back(1, dcols);
+    }
+}
+
+thread_local! {
+    /// Each thread's patch matrices (index 0) and their gradients (1), kept between calls: allocating and
+    /// freeing megabytes per layer cost page faults and, with two threads, a TLB shootdown per free.
+    static SCRATCH: [std::cell::Cell<Vec<f32>>; 2] = const { [std::cell::Cell::new(Vec::new()), std::cell::Cell::new(Vec::new())] };
+}
+
+/// This thread's scratch buffer `which`, at least `len` values long (contents unspecified).
+fn scratch(which: usize, len: usize) -> Vec<f32> {
+    let mut buffer = SCRATCH.with(|s| s[which].take());
+    if buffer.len() < len {
+        buffer.resize(len, 0.0);
+    }
+    buffer
+}
+
+/// Returns a buffer from [`scratch`] for the next call.
+fn give_back(which: usize, buffer: Vec<f32>) {
+    SCRATCH.with(|s| s[which].set(buffer));
+}
+
+/// Copies `from` onto `to`. A channels-first patch row is many copies of one kernel row (8 values in the
+/// first layer): at the Nature CNN's widths a fixed-size copy the compiler turns into one vector move,
+/// rather than a `memcpy` call each (those were 15% of an update).
+#[inline(always)]
+fn copy_span(to: &mut [f32], from: &[f32]) {
+    fn fixed<const N: usize>(to: &mut [f32], from: &[f32]) {
+        if let (Ok(to), Ok(from)) = (<&mut [f32; N]>::try_from(to), <&[f32; N]>::try_from(from)) {
+            *to = *from;
+        }
+    }
+    match to.len() {
+        8 => fixed::<8>(to, from),
+        4 => fixed::<4>(to, from),
+        3 => fixed::<3>(to, from),
+        _ => to.copy_from_slice(from),
+    }
+}
+
+/// Where a batch of `images` images splits into the two halves that may run on two threads.
+fn halves(images: usize) -> usize {
+    images.div_ceil(2)
+}
+
+/// `first` and `second`, on two threads when `parallel`, else one after the other on this one.
+fn both<A: Send, B: Send>(
+    parallel: bool,
+    first: impl FnOnce() -> A + Send,
+    second: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    match parallel {
+        true => on_two_threads(first, second),
+        false => (first(), second()),
+    }
+}
+
+impl ConvRelu {
+    /// The forward pass of `images` flat images, on two threads when `parallel`.
+    pub(crate) fn forward(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        bias: &[f32],
+        parallel: bool,
+    ) -> Vec<f32> {
+        let images = x.len() / self.shape.input_len();
+        let weights = self.weight_matrix(weight);
+        let mut y = vec![0.0; images * self.shape.output_len()];
+        let split = halves(images);
+        let (x_first, x_second) = x.split_at(split * self.shape.input_len());
+        let (y_first, y_second) = y.split_at_mut(split * self.shape.output_len());
+        let weights = &weights;
+        both(
+            parallel && images > 1,
+            || self.forward_images(x_first, weights, bias, y_first),
+            || self.forward_images(x_second, weights, bias, y_second),
+        );
+        y
+    }
+
+    /// Input, weight and bias gradients (the input's only when `input_gradient`), on two threads when
+    /// `parallel`. `y` is the forward pass's output, `dy` its gradient.
+    pub(crate) fn backward(
+        &self,
+        (x, weight, y, dy): (&[f32], &[f32], &[f32], &[f32]),
+        input_gradient: bool,
+        parallel: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+        let images = x.len() / self.shape.input_len();
+        let filters = self.shape.filters;
+        let weights = self.weight_matrix(weight);
+        let dz: Vec<f32> = y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
+        let mut dx = input_gradient.then(|| vec![0.0; x.len()]);
+        let split = halves(images);
+        let (x_first, x_second) = x.split_at(split * self.shape.input_len());
+        let (dz_first, dz_second) = dz.split_at(split * self.shape.output_len());
+        let (dx_first, dx_second) = match dx.as_deref_mut() {
+            Some(dx) => {
+                let (first, second) = dx.split_at_mut(split * self.shape.input_len());
+                (Some(first), Some(second))
+            }
+            None => (None, None),
+        };
+        let weights = &weights;
+        let half = |x: &[f32], dz: &[f32], dx: Option<&mut [f32]>| {
+            let (mut dw, mut db) = (vec![0.0; weights.len()], vec![0.0; filters]);
+            self.backward_images(x, weights, dz, (&mut dw, &mut db), dx);
+            (dw, db)
+        };
+        let ((mut dw, mut db), (dw_second, db_second)) = both(
+            parallel && images > 1,
+            || half(x_first, dz_first, dx_first),
+            || half(x_second, dz_second, dx_second),
+        );
+        dw.iter_mut().zip(&dw_second).for_each(|(a, b)| *a += b);
+        db.iter_mut().zip(&db_second).for_each(|(a, b)| *a += b);
+        (dx, self.weight_layout(dw), db)
+    }
+}
+
+impl CustomOp3 for ConvRelu {
+    fn name(&self) -> &'static str {
+        "conv-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let ConvShape { channels, filters, kernel, .. } = self.shape;
+        self.shape.output_size()?;
+        let (images, values) = xl.shape().dims2()?;
+        if values != self.shape.input_len()
+            || wl.dims() != [filters, channels, kernel, kernel]
+            || bl.shape().elem_count() != filters
+        {
+            candle_core::bail!(
+                "{op}: x {:?}, W {:?}, b {:?} do not fit {:?}",
+                xl.dims(),
+                wl.dims(),
+                bl.dims(),
+                self.shape
+            );
+        }
+        let (x, w, b) = (f32_slice(op, x, xl)?, f32_slice(op, w, wl)?, f32_slice(op, b, bl)?);
+        let y = self.forward(x, w, b, update_has_two_threads());
+        Ok((CpuStorage::F32(y), Shape::from((images, self.shape.output_len()))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let op = self.name();
+        let (x_track, w_track) = (x.track_op(), w.track_op() || b.track_op());
+        if !x_track && !w_track {
+            return Ok((None, None, None));
+        }
+        let (dx, dw, db) = with_f32(op, x, |x_data| {
+            with_f32(op, w, |w_data| {
+                with_f32(op, y, |y_data| {
+                    with_f32(op, dy, |dy_data| {
+                        Ok(self.backward(
+                            (x_data, w_data, y_data, dy_data),
+                            x_track,
+                            update_has_two_threads(),
+                        ))
+                    })
+                })
+            })
+        })?;
+        let dx = dx.map(|dx| Tensor::from_vec(dx, x.shape(), x.device())).transpose()?;
+        let (dw, db) = match w_track {
+            true => (
+                Some(Tensor::from_vec(dw, w.shape(), w.device())?),
+                Some(Tensor::from_vec(db, b.shape(), b.device())?),
+            ),
+            false => (None, None),
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::testing::{close, values};
+    use candle_core::{Device, Var};
+
+    fn tensor(n: usize, scale: f32, phase: f32, shape: &[usize]) -> Tensor {
+        let v: Vec<f32> = values(n, scale)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + (i as f32 * phase).sin() * scale)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// Shapes with odd sizes, a stride that skips pixels, more than one chunk and unequal halves.
+    fn cases() -> Vec<(ConvShape, usize)> {
+        vec![
+            (ConvShape { channels: 3, height: 11, width: 13, filters: 5, kernel: 3, stride: 2 }, 5),
+            (ConvShape { channels: 4, height: 36, width: 36, filters: 8, kernel: 8, stride: 4 }, 3),
+            (ConvShape { channels: 2, height: 7, width: 6, filters: 3, kernel: 2, stride: 1 }, 1),
+            (ConvShape { channels: 6, height: 9, width: 9, filters: 4, kernel: 4, stride: 2 }, 2),
+        ]
+    }
+
+    /// candle's own ops: relu(conv2d(scale * x, W) + b), channels-last rows out.
+    fn reference(x_nchw: &Tensor, w: &Tensor, b: &Tensor, s: &ConvShape, scale: f64) -> Tensor {
+        let y = (x_nchw * scale).unwrap().conv2d(w, 0, s.stride, 1, 1).unwrap();
+        let y = y.broadcast_add(&b.reshape((1, s.filters, 1, 1)).unwrap()).unwrap().relu().unwrap();
+        let images = y.dim(0).unwrap();
+        y.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap().reshape((images, ())).unwrap()
+    }
+
+    /// The op's forward pass and its three gradients match candle's conv2d and autograd in both input
+    /// layouts, on two threads and on one.
+    #[test]
+    fn conv_relu_matches_candle_forward_and_backward() {
+        for (s, images) in cases() {
+            let (c, h, w) = (s.channels, s.height, s.width);
+            let x_nchw =
+                Var::from_tensor(&tensor(images * c * h * w, 0.11, 0.7, &[images, c, h, w]))
+                    .unwrap();
+            let weight = Var::from_tensor(&tensor(
+                s.filters * s.patch_len(),
+                0.05,
+                1.3,
+                &[s.filters, c, s.kernel, s.kernel],
+            ))
+            .unwrap();
+            let bias =
+                Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
+            let expected = reference(&x_nchw, &weight, &bias, &s, 0.5);
+            let probe = tensor(expected.elem_count(), 0.3, 2.1, expected.dims());
+            let expected_grads =
+                (&expected * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(
+                expected.flatten_all().unwrap().to_vec1::<f32>().unwrap().contains(&0.0),
+                "the ReLU clips some outputs"
+            );
+            for layout in [ImageLayout::ChannelsFirst, ImageLayout::ChannelsLast] {
+                let op = ConvRelu { shape: s, input_layout: layout, input_scale: 0.5 };
+                let x = match layout {
+                    ImageLayout::ChannelsFirst => x_nchw.as_tensor().reshape((images, ())).unwrap(),
+                    ImageLayout::ChannelsLast => x_nchw
+                        .permute((0, 2, 3, 1))
+                        .unwrap()
+                        .contiguous()
+                        .unwrap()
+                        .reshape((images, ()))
+                        .unwrap(),
+                };
+                let y = x.apply_op3(weight.as_tensor(), bias.as_tensor(), op).unwrap();
+                assert!(close(&y, &expected, 1e-4), "{s:?} {layout:?} forward");
+                let grads = (&y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+                let dx = grads.get(&x_nchw).unwrap();
+                assert!(
+                    close(dx, expected_grads.get(&x_nchw).unwrap(), 1e-4),
+                    "{s:?} {layout:?} dx"
+                );
+                assert!(
+                    close(grads.get(&weight).unwrap(), expected_grads.get(&weight).unwrap(), 1e-4),
+                    "{s:?} {layout:?} dW"
+                );
+                assert!(
+                    close(grads.get(&bias).unwrap(), expected_grads.get(&bias).unwrap(), 1e-4),
+                    "{s:?} {layout:?} db"
+                );
+            }
+        }
+    }
+
+    /// Frozen weights (acting, or a detached copy) get no gradient, and the frames (not a Var) none
+    /// either, while the weights' gradient is unchanged.
+    #[test]
+    fn conv_relu_computes_only_tracked_gradients() {
+        let (s, images) = cases()[1];
+        let x = tensor(images * s.input_len(), 3.0, 0.3, &[images, s.input_len()]).abs().unwrap();
+        let weight = Var::from_tensor(&tensor(
+            s.filters * s.patch_len(),
+            0.05,
+            1.3,
+            &[s.filters, s.channels, s.kernel, s.kernel],
+        ))
+        .unwrap();
+        let bias = Var::from_tensor(
+            &Tensor::zeros((1, s.filters, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+        let op = ConvRelu {
+            shape: s,
+            input_layout: ImageLayout::ChannelsFirst,
+            input_scale: 1.0 / 255.0,
+        };
+        let frozen =
+            x.apply_op3(&weight.as_tensor().detach(), &bias.as_tensor().detach(), op).unwrap();
+        assert!(frozen.sum_all().unwrap().backward().unwrap().get(&weight).is_none());
+        let y = x.apply_op3(weight.as_tensor(), bias.as_tensor(), op).unwrap();
+        let grads = y.sum_all().unwrap().backward().unwrap();
+        let x_nchw = x.reshape((images, s.channels, s.height, s.width)).unwrap();
+        let expected = reference(&x_nchw, &weight, &bias, &s, 1.0 / 255.0);
+        let expected_grads = expected.sum_all().unwrap().backward().unwrap();
+        assert!(close(&y, &expected, 1e-4));
+        assert!(close(grads.get(&weight).unwrap(), expected_grads.get(&weight).unwrap(), 1e-3));
+        assert!(grads.get(&x).is_none());
+    }
+
+    /// The halves on two threads give the same bits as on one: `--threads` never changes a run.
+    #[test]
+    fn conv_relu_gives_the_same_bits_on_one_and_two_threads() {
+        for (s, images) in cases() {
+            let op =
+                ConvRelu { shape: s, input_layout: ImageLayout::ChannelsLast, input_scale: 1.0 };
+            let x = values(images * s.input_len(), 0.1);
+            let w: Vec<f32> =
+                values(s.filters * s.patch_len(), 0.03).iter().map(|v| v.sin()).collect();
+            let b = vec![0.01; s.filters];
+            let (one, two) = (op.forward(&x, &w, &b, false), op.forward(&x, &w, &b, true));
+            assert_eq!(one, two);
+            let dy: Vec<f32> = (0..one.len()).map(|i| (i as f32 * 0.37).cos()).collect();
+            let one = op.backward((&x, &w, &one, &dy), true, false);
+            let two = op.backward((&x, &w, &two, &dy), true, true);
+            assert_eq!(one, two, "{s:?}");
+            assert!(one.1.iter().any(|&g| g != 0.0));
+        }
+    }
+
+    #[test]
+    fn an_image_smaller_than_the_kernel_is_refused() {
+        let s = ConvShape { channels: 1, height: 5, width: 20, filters: 2, kernel: 8, stride: 4 };
+        let error = s.output_size().unwrap_err().to_string();
+        assert!(error.contains("8x8") && error.contains("5x20"), "{error}");
+    }
+}
