@@ -1,12 +1,13 @@
 //! PPO's Atari update on the Nature CNN, timed without an env: the rlx-rs side of
 //! `scripts/bench_torch_cnn.py` (same shapes, same steps). A policy and a critic torso (4 actions), each
 //! with Adam behind global-norm clipping, on minibatches of 256 random 4x84x84 frames: one minibatch step is
-//! a policy loss through the categorical head and a value loss, each minimised. Acting is one sampled
+//! a policy loss through the categorical head and a value loss, each minimised, side by side as in ppo. Acting is one sampled
 //! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass.
 //!
 //! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS]`
 
-use envs::nn::{batch, ActorCritic};
+use candle_core::Tensor;
+use envs::nn::{batch, side_by_side, ActorCritic};
 use envs::ObservationIndices;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,16 +40,28 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let advantages: Vec<f32> = (0..minibatch).map(|_| rng.random_range(-1.0..1.0)).collect();
 
+    // As ppo's update: the policy's and the critic's steps side by side on the update's two threads.
     let minibatch_step = |agent: &mut ActorCritic| -> anyhow::Result<()> {
         let obs = batch(&frames, obs_dim)?;
-        let evaluation = agent.policy.evaluate(&obs, &batch(&taken, actions)?)?;
-        let advantages = candle_core::Tensor::from_slice(&advantages, minibatch, obs.device())?;
-        let policy_loss = ((evaluation.log_prob * advantages)?.mean_all()?.neg()?
-            - (evaluation.entropy.mean_all()? * 0.01)?)?;
-        agent.policy_optimizer.minimize(&policy_loss)?;
-        let value_loss = (agent.critic.forward(&obs)?.sqr()?.mean_all()? * 0.5)?;
-        agent.critic_optimizer.minimize(&value_loss)?;
-        Ok(())
+        let (policy, policy_optimizer) = (&agent.policy, &mut agent.policy_optimizer);
+        let (critic, critic_optimizer) = (&agent.critic, &mut agent.critic_optimizer);
+        let (policy_step, critic_step) = side_by_side(
+            || -> anyhow::Result<()> {
+                let evaluation = policy.evaluate(&obs, &batch(&taken, actions)?)?;
+                let advantages = Tensor::from_slice(&advantages, minibatch, obs.device())?;
+                let policy_loss = ((evaluation.log_prob * advantages)?.mean_all()?.neg()?
+                    - (evaluation.entropy.mean_all()? * 0.01)?)?;
+                policy_optimizer.minimize(&policy_loss)?;
+                Ok(())
+            },
+            || -> anyhow::Result<()> {
+                let value_loss = (critic.forward(&obs)?.sqr()?.mean_all()? * 0.5)?;
+                critic_optimizer.minimize(&value_loss)?;
+                Ok(())
+            },
+        );
+        policy_step?;
+        critic_step
     };
     let acting_frames = &frames[..8 * obs_dim];
     for _ in 0..2 {
