@@ -5,7 +5,8 @@
 //! PyTorch's. Here each layer is im2col + one gemm per chunk of images: the patches under every output
 //! position become the rows of a matrix (`cols`, one row per position, one column per weight of a filter),
 //! and `y = relu(scale * cols W^T + b)`. The backward pass recomputes the patches rather than keeping a
-//! ~100 MB matrix per layer alive between the passes: `dW = scale * dz^T cols`, `db = column sums of dz`
+//! ~100 MB matrix per layer alive between the passes: `dW = scale * dz^T cols` (computed as its transpose,
+//! the orientation gemm runs fastest here), `db = column sums of dz`
 //! and, only where the input tracks a gradient (not for the frames themselves), `dx = col2im(scale * dz W)`,
 //! with `dz` the output gradient masked by the ReLU.
 //!
@@ -78,8 +79,8 @@ impl ConvShape {
     }
 
     /// Images per gemm: as many as keep a chunk's patch matrix near 1 MB, the size of a core's L2 cache
-    /// here, so im2col's writes are still cached when gemm reads them (measured against 0.5, 2 and 4 MB and
-    /// whole-batch gemms: BENCHMARKS.md).
+    /// here, so im2col's writes are still cached when gemm reads them (BENCHMARKS.md, "Atari PPO training
+    /// speed").
     fn chunk_images(&self) -> usize {
         const CHUNK_VALUES: usize = 1 << 18;
         (CHUNK_VALUES / (self.positions() * self.patch_len()).max(1)).max(1)
@@ -255,8 +256,8 @@ impl ConvRelu {
     }
 
     /// The backward pass over whole images: adds their transposed weight gradient (patch x filters) to
-    /// `dw_t` and their bias gradient to `db`, and
-    /// writes their input gradients to `dimages` when it is given. `dz` is the ReLU-masked output gradient.
+    /// `dw_t` and their bias gradient to `db`, and writes their input gradients to `dimages` when it is
+    /// given. `dz` is the ReLU-masked output gradient.
     fn backward_images(
         &self,
         images: &[f32],
