@@ -83,15 +83,24 @@ impl Checkpointed for Agent {
 
 impl Agent {
     /// The agent for `obs_dim`-value observations, of which the network sees what `indices`' policy list
-    /// selects (it acts, so it takes what a policy may see); the target starts as a copy.
+    /// selects (it acts, so it takes what a policy may see), or for `image` frames (the Nature CNN); the
+    /// target starts as a copy.
     pub fn new(
         hp: &Hyperparameters,
-        (obs_dim, indices): (usize, &ObservationIndices),
+        (obs_dim, image, indices): (usize, Option<[usize; 3]>, &ObservationIndices),
         nr_actions: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Agent> {
-        let input = InputColumns::policy(obs_dim, indices)?;
-        let q_network = QNetwork::new(input, nr_actions, hp.nr_hidden_units as usize, rng)?;
+        let q_network = match image {
+            Some(_) if indices.any() => anyhow::bail!(
+                "observation indices select values of flat observations; this env's are images"
+            ),
+            Some(image) => QNetwork::cnn(image, nr_actions, rng)?,
+            None => {
+                let input = InputColumns::policy(obs_dim, indices)?;
+                QNetwork::new(input, nr_actions, hp.nr_hidden_units as usize, rng)?
+            }
+        };
         Ok(Agent {
             optimizer: Adam::new(q_network.vars(), hp.learning_rate),
             target_network: q_network.duplicate()?,
@@ -244,7 +253,7 @@ mod tests {
         let hp = hp(&["--nr-hidden-units", "16", "--learning-rate", "0.01"]);
         let indices = ObservationIndices { policy: None, critic: None };
         let mut agent =
-            Agent::new(&hp, (3, &indices), 2, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+            Agent::new(&hp, (3, None, &indices), 2, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
         let data = Batch {
             observations: vec![0.1, 0.2, 0.3, -0.4, 0.5, -0.6],
             next_observations: vec![0.0; 6],
@@ -278,7 +287,8 @@ mod tests {
     fn epsilon_greedy_acting() {
         let hp = hp(&["--nr-hidden-units", "8"]);
         let indices = ObservationIndices { policy: None, critic: None };
-        let agent = Agent::new(&hp, (3, &indices), 3, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        let agent =
+            Agent::new(&hp, (3, None, &indices), 3, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
         let obs = [0.3, -0.7, 0.1];
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         assert_eq!(agent.act(&obs, 0.0, &mut rng).unwrap(), agent.act_greedy(&obs).unwrap());

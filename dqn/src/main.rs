@@ -99,7 +99,11 @@ fn train(config: &Config) -> Result<()> {
 
 /// Builds the agent, from `--load-model` if given (checking it fits the env).
 fn make_agent(config: &Config, spec: &envs::EnvSpec, rng: &mut ChaCha8Rng) -> Result<Agent> {
-    let observations = (spec.observation_space.flat_dim(), &spec.observation_indices);
+    let image = match spec.observation_space {
+        envs::Space::Image { channels, height, width } => Some([channels, height, width]),
+        _ => None,
+    };
+    let observations = (spec.observation_space.flat_dim(), image, &spec.observation_indices);
     let nr_actions = ActionSpace::of(spec, ALGORITHM)?.policy_outputs();
     let agent = Agent::new(&config.hp, observations, nr_actions, rng)?;
     if let Some(dir) = &config.runner.load_model {
@@ -112,7 +116,6 @@ fn make_agent(config: &Config, spec: &envs::EnvSpec, rng: &mut ChaCha8Rng) -> Re
 fn test(config: &Config) -> Result<()> {
     let mut env = config.env.make_one(0)?;
     let spec = env.spec().clone();
-    envs::require_vector_observations(&spec, ALGORITHM)?;
     envs::require_action_space(&spec, envs::SpaceKind::Discrete, ALGORITHM)?;
     let actions = ActionSpace::of(&spec, ALGORITHM)?;
     let agent = make_agent(config, &spec, &mut ChaCha8Rng::seed_from_u64(config.runner.seed))?;

@@ -1,16 +1,20 @@
-//! DQN's network: Q(s, .) for every discrete action at once, an MLP of two ReLU hidden layers on vector
-//! observations with PyTorch's default init, drawn from the seeded generator, computed as one op
-//! ([`envs::nn::Ensemble`] of one member: one forward and one hand-written backward for all layers).
+//! DQN's network: Q(s, .) for every discrete action at once. On vector observations an MLP of two ReLU
+//! hidden layers with PyTorch's default init, drawn from the seeded generator, computed as one op
+//! ([`envs::nn::Ensemble`] of one member: one forward and one hand-written backward for all layers); on
+//! image observations (Atari) the Nature CNN of Mnih et al. 2015 ([`envs::nn::NatureCnn`], shared with ppo).
 
 use anyhow::Result;
 use candle_core::{Tensor, Var};
-use envs::nn::{batch, Ensemble, InputColumns};
+use envs::nn::{batch, Ensemble, InputColumns, NatureCnn};
 use rand_chacha::ChaCha8Rng;
 
-pub struct QNetwork {
-    pub net: Ensemble,
-    /// The observation values the network takes (all by default).
-    pub input: InputColumns,
+pub enum QNetwork {
+    Mlp {
+        net: Ensemble,
+        /// The observation values the network takes (all by default).
+        input: InputColumns,
+    },
+    Cnn(NatureCnn),
 }
 
 impl QNetwork {
@@ -22,17 +26,30 @@ impl QNetwork {
         rng: &mut ChaCha8Rng,
     ) -> Result<QNetwork> {
         let sizes = [obs_dim, hidden, hidden, nr_actions];
-        Ok(QNetwork { net: Ensemble::pytorch_default(1, &sizes, rng)?, input })
+        Ok(QNetwork::Mlp { net: Ensemble::pytorch_default(1, &sizes, rng)?, input })
+    }
+
+    /// The Nature CNN for frames of (channels, height, width): orthogonal weights (gain sqrt 2, output
+    /// layer gain 1) and zero biases, as ppo's torsos.
+    pub fn cnn(image: [usize; 3], nr_actions: usize, rng: &mut ChaCha8Rng) -> Result<QNetwork> {
+        Ok(QNetwork::Cnn(NatureCnn::new(image, nr_actions, 1.0, rng)?))
     }
 
     /// Q(s, a) for every action, (batch, actions), in the graph.
     pub fn forward(&self, obs: &Tensor) -> Result<Tensor> {
-        Ok(self.net.forward(&self.input.select(obs)?)?.squeeze(0)?)
+        Ok(match self {
+            QNetwork::Mlp { net, input } => net.forward(&input.select(obs)?)?.squeeze(0)?,
+            QNetwork::Cnn(cnn) => cnn.apply(obs, false)?,
+        })
     }
 
     /// Q values with the weights cut from the graph (targets, acting).
     pub fn forward_frozen(&self, obs: &Tensor) -> Result<Tensor> {
-        Ok(self.net.forward_frozen(&self.input.select(obs)?)?.squeeze(0)?.detach())
+        Ok(match self {
+            QNetwork::Mlp { net, input } => net.forward_frozen(&input.select(obs)?)?.squeeze(0)?,
+            QNetwork::Cnn(cnn) => cnn.apply(obs, true)?,
+        }
+        .detach())
     }
 
     /// The greedy action argmax_a Q(s, a) of each row of the flat `observations`.
@@ -42,11 +59,19 @@ impl QNetwork {
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        self.net.vars()
+        match self {
+            QNetwork::Mlp { net, .. } => net.vars(),
+            QNetwork::Cnn(cnn) => cnn.vars(),
+        }
     }
 
-    /// A copy whose weights are a separate variable (the target network).
+    /// A copy whose weights are separate variables (the target network).
     pub fn duplicate(&self) -> Result<QNetwork> {
-        Ok(QNetwork { net: self.net.duplicate()?, input: self.input.clone() })
+        Ok(match self {
+            QNetwork::Mlp { net, input } => {
+                QNetwork::Mlp { net: net.duplicate()?, input: input.clone() }
+            }
+            QNetwork::Cnn(cnn) => QNetwork::Cnn(cnn.duplicate()?),
+        })
     }
 }

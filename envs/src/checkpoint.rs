@@ -13,7 +13,7 @@
 //! is a plain folder, keep loading; their first new save moves that folder aside.
 
 use crate::nn::Adam;
-use crate::replay_buffer::ReplayBuffer;
+use crate::replay_buffer::{ArrayValues, ReplayBuffer, SavedValues};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
@@ -357,11 +357,18 @@ pub fn save_latest<I: Serialize, X: Serialize>(dir: &Path, latest: &Latest<I, X>
             .context("writing the optimizer state")?;
         if let Some(buffer) = latest.replay_buffer {
             let mut arrays = HashMap::new();
-            let columns = buffer.to_arrays().into_iter().map(|a| (a.name, a.values, a.width));
-            for (name, values, width) in columns.chain(latest.replay_columns.iter().copied()) {
-                let rows = values.len() / width.max(1);
-                arrays
-                    .insert(name.to_string(), Tensor::from_slice(values, (rows, width), &device)?);
+            let own = buffer.to_arrays().into_iter().map(|a| (a.name, a.values, a.width));
+            let extra = latest.replay_columns.iter().map(|&(n, v, w)| (n, SavedValues::F32(v), w));
+            for (name, values, width) in own.chain(extra) {
+                let tensor = match values {
+                    SavedValues::F32(v) => {
+                        Tensor::from_slice(v, (v.len() / width.max(1), width), &device)?
+                    }
+                    SavedValues::U8(v) => {
+                        Tensor::from_slice(v, (v.len() / width.max(1), width), &device)?
+                    }
+                };
+                arrays.insert(name.to_string(), tensor);
             }
             candle_core::safetensors::save(&arrays, fresh.join(REPLAY_BUFFER))
                 .context("writing the replay buffer")?;
@@ -429,13 +436,17 @@ pub fn load_latest<X: DeserializeOwned>(
             .with_context(|| format!("reading {}", path.display()))?;
         let mut own = Vec::new();
         for (name, tensor) in saved {
-            let values = tensor.flatten_all()?.to_vec1::<f32>()?;
-            match ReplayBuffer::COLUMNS.contains(&name.as_str()) {
-                true => own.push((name, values)),
-                false => drop(replay_columns.insert(name, values)),
+            // Pixel observations are saved as bytes, everything else as floats.
+            let values = match tensor.dtype() {
+                candle_core::DType::U8 => ArrayValues::U8(tensor.flatten_all()?.to_vec1::<u8>()?),
+                _ => ArrayValues::F32(tensor.flatten_all()?.to_vec1::<f32>()?),
+            };
+            match (ReplayBuffer::COLUMNS.contains(&name.as_str()), values) {
+                (true, values) => own.push((name, values)),
+                (false, ArrayValues::F32(values)) => drop(replay_columns.insert(name, values)),
+                (false, ArrayValues::U8(_)) => bail!("{}: `{name}` is bytes", path.display()),
             }
         }
-        let own: Vec<(&str, Vec<f32>)> = own.iter().map(|(n, v)| (n.as_str(), v.clone())).collect();
         buffer.restore(&own, next)?;
     }
     Ok(Restored { state, replay_columns })

@@ -1,5 +1,8 @@
-//! The uniform replay buffer of the off-policy algorithms: a fixed-size ring of transitions in flat `f32`
-//! arrays, sampled uniformly with replacement. `envs::checkpoint` saves and restores it with `models/latest`.
+//! The uniform replay buffer of the off-policy algorithms: a fixed-size ring of transitions in flat arrays,
+//! sampled uniformly with replacement. `envs::checkpoint` saves and restores it with `models/latest`.
+//! Observations are `f32`, or one byte per value for image frames (pixels 0-255, which a byte holds
+//! exactly): a quarter of the memory, what lets 100k Atari transitions (two 4x84x84 stacks each) fit in
+//! 5.6 GB rather than 22.6 GB.
 
 use crate::vector::VecStep;
 use rand::Rng;
@@ -9,9 +12,9 @@ pub struct ReplayBuffer {
     capacity: usize,
     obs_dim: usize,
     action_dim: usize,
-    observations: Vec<f32>,
+    observations: Observations,
     /// The true next observation of each transition (the final one where an episode ended).
-    next_observations: Vec<f32>,
+    next_observations: Observations,
     /// Actions in the policy's [-1, 1] space, before rescaling to the env's bounds.
     actions: Vec<f32>,
     rewards: Vec<f32>,
@@ -21,10 +24,100 @@ pub struct ReplayBuffer {
     next: usize,
 }
 
+/// Stored observations: `f32` values, or bytes for image pixels.
+enum Observations {
+    Floats(Vec<f32>),
+    Bytes(Vec<u8>),
+}
+
+impl Observations {
+    fn write(&mut self, at: usize, values: &[f32]) {
+        match self {
+            Observations::Floats(stored) => stored[at..at + values.len()].copy_from_slice(values),
+            // Pixels are whole numbers in 0..=255: the cast is exact.
+            Observations::Bytes(stored) => stored[at..at + values.len()]
+                .iter_mut()
+                .zip(values)
+                .for_each(|(byte, &value)| *byte = value as u8),
+        }
+    }
+
+    fn append_to(&self, range: std::ops::Range<usize>, out: &mut Vec<f32>) {
+        match self {
+            Observations::Floats(stored) => out.extend_from_slice(&stored[range]),
+            Observations::Bytes(stored) => out.extend(stored[range].iter().map(|&b| f32::from(b))),
+        }
+    }
+
+    fn values(&self, len: usize) -> SavedValues<'_> {
+        match self {
+            Observations::Floats(stored) => SavedValues::F32(&stored[..len]),
+            Observations::Bytes(stored) => SavedValues::U8(&stored[..len]),
+        }
+    }
+
+    fn restore(&mut self, values: &ArrayValues) -> anyhow::Result<()> {
+        match (self, values) {
+            (Observations::Floats(stored), ArrayValues::F32(saved)) => {
+                stored[..saved.len()].copy_from_slice(saved)
+            }
+            (Observations::Bytes(stored), ArrayValues::U8(saved)) => {
+                stored[..saved.len()].copy_from_slice(saved)
+            }
+            _ => anyhow::bail!(
+                "the saved replay buffer's observations are of another type than this env's (floats vs pixels)"
+            ),
+        }
+        Ok(())
+    }
+}
+
+/// The values of one saved array, in its stored type.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SavedValues<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+impl SavedValues<'_> {
+    /// The values as `f32` (bytes converted).
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self {
+            SavedValues::F32(values) => values.to_vec(),
+            SavedValues::U8(values) => values.iter().map(|&b| f32::from(b)).collect(),
+        }
+    }
+}
+
+/// The values of one array read back from a checkpoint.
+#[derive(Clone, Debug)]
+pub enum ArrayValues {
+    F32(Vec<f32>),
+    U8(Vec<u8>),
+}
+
+impl ArrayValues {
+    fn len(&self) -> usize {
+        match self {
+            ArrayValues::F32(values) => values.len(),
+            ArrayValues::U8(values) => values.len(),
+        }
+    }
+
+    fn floats(&self) -> anyhow::Result<&[f32]> {
+        match self {
+            ArrayValues::F32(values) => Ok(values),
+            ArrayValues::U8(_) => {
+                anyhow::bail!("a saved replay buffer column is bytes, not floats")
+            }
+        }
+    }
+}
+
 /// One field of all stored transitions, `width` values per transition.
 pub struct SavedArray<'a> {
     pub name: &'static str,
-    pub values: &'a [f32],
+    pub values: SavedValues<'a>,
     pub width: usize,
 }
 
@@ -46,12 +139,27 @@ impl ReplayBuffer {
         ["observations", "next_observations", "actions", "rewards", "terminations"];
 
     pub fn new(capacity: usize, obs_dim: usize, action_dim: usize) -> ReplayBuffer {
+        let floats = || Observations::Floats(vec![0.0; capacity * obs_dim]);
+        ReplayBuffer::with_observations(capacity, (obs_dim, floats(), floats()), action_dim)
+    }
+
+    /// A buffer whose observations are image pixels (whole numbers in 0..=255), stored as bytes.
+    pub fn for_pixels(capacity: usize, obs_dim: usize, action_dim: usize) -> ReplayBuffer {
+        let bytes = || Observations::Bytes(vec![0; capacity * obs_dim]);
+        ReplayBuffer::with_observations(capacity, (obs_dim, bytes(), bytes()), action_dim)
+    }
+
+    fn with_observations(
+        capacity: usize,
+        (obs_dim, observations, next_observations): (usize, Observations, Observations),
+        action_dim: usize,
+    ) -> ReplayBuffer {
         ReplayBuffer {
             capacity,
             obs_dim,
             action_dim,
-            observations: vec![0.0; capacity * obs_dim],
-            next_observations: vec![0.0; capacity * obs_dim],
+            observations,
+            next_observations,
             actions: vec![0.0; capacity * action_dim],
             rewards: vec![0.0; capacity],
             terminations: vec![0.0; capacity],
@@ -71,8 +179,8 @@ impl ReplayBuffer {
     ) {
         let i = self.next;
         let (o, a) = (self.obs_dim, self.action_dim);
-        self.observations[i * o..(i + 1) * o].copy_from_slice(obs);
-        self.next_observations[i * o..(i + 1) * o].copy_from_slice(next_obs);
+        self.observations.write(i * o, obs);
+        self.next_observations.write(i * o, next_obs);
         self.actions[i * a..(i + 1) * a].copy_from_slice(action);
         self.rewards[i] = reward;
         self.terminations[i] = if terminated { 1.0 } else { 0.0 };
@@ -83,9 +191,11 @@ impl ReplayBuffer {
     /// Stores every env copy's transition of one vector step: copy `i` went from `observations` row `i`
     /// with `actions` row `i` to `step.next_observations` row `i` (its true next observation, also where
     /// the episode ended and the copy was reset, so a truncated episode bootstraps from where it ended).
-    /// The memory `capacity` transitions take (observation, next observation, action, reward, termination).
-    pub fn bytes_needed(capacity: usize, obs_dim: usize, action_dim: usize) -> u64 {
-        capacity as u64 * (2 * obs_dim as u64 + action_dim as u64 + 2) * 4
+    /// The memory `capacity` transitions take (observation, next observation, action, reward, termination),
+    /// with observations of `f32` values or, for `pixels`, of bytes.
+    pub fn bytes_needed(capacity: usize, obs_dim: usize, action_dim: usize, pixels: bool) -> u64 {
+        let observation_bytes = if pixels { 1 } else { 4 };
+        capacity as u64 * (2 * obs_dim as u64 * observation_bytes + (action_dim as u64 + 2) * 4)
     }
 
     pub fn push_vector_step(&mut self, observations: &[f32], actions: &[f32], step: &VecStep) {
@@ -119,11 +229,11 @@ impl ReplayBuffer {
         let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
         let array = |name, values, width| SavedArray { name, values, width };
         vec![
-            array("observations", &self.observations[..n * o], o),
-            array("next_observations", &self.next_observations[..n * o], o),
-            array("actions", &self.actions[..n * a], a),
-            array("rewards", &self.rewards[..n], 1),
-            array("terminations", &self.terminations[..n], 1),
+            array("observations", self.observations.values(n * o), o),
+            array("next_observations", self.next_observations.values(n * o), o),
+            array("actions", SavedValues::F32(&self.actions[..n * a]), a),
+            array("rewards", SavedValues::F32(&self.rewards[..n]), 1),
+            array("terminations", SavedValues::F32(&self.terminations[..n]), 1),
         ]
     }
 
@@ -133,22 +243,32 @@ impl ReplayBuffer {
     }
 
     /// Refills the buffer from [`Self::to_arrays`]'s output.
-    pub fn restore(&mut self, arrays: &[(&str, Vec<f32>)], next: usize) -> anyhow::Result<()> {
+    pub fn restore(&mut self, arrays: &[(String, ArrayValues)], next: usize) -> anyhow::Result<()> {
         let mut len = None;
         for (name, values) in arrays {
-            let (target, width) = match *name {
-                "observations" => (&mut self.observations, self.obs_dim),
-                "next_observations" => (&mut self.next_observations, self.obs_dim),
-                "actions" => (&mut self.actions, self.action_dim),
-                "rewards" => (&mut self.rewards, 1),
-                "terminations" => (&mut self.terminations, 1),
+            let width = match name.as_str() {
+                "observations" | "next_observations" => self.obs_dim,
+                "actions" => self.action_dim,
+                "rewards" | "terminations" => 1,
                 other => anyhow::bail!("unknown replay buffer array `{other}`"),
             };
             let n = values.len() / width.max(1);
             if n > self.capacity || *len.get_or_insert(n) != n {
                 anyhow::bail!("saved replay buffer does not fit --buffer-size {}", self.capacity);
             }
-            target[..values.len()].copy_from_slice(values);
+            match name.as_str() {
+                "observations" => self.observations.restore(values)?,
+                "next_observations" => self.next_observations.restore(values)?,
+                column => {
+                    let target = match column {
+                        "actions" => &mut self.actions,
+                        "rewards" => &mut self.rewards,
+                        _ => &mut self.terminations,
+                    };
+                    let saved = values.floats()?;
+                    target[..saved.len()].copy_from_slice(saved);
+                }
+            }
         }
         self.len = len.unwrap_or(0);
         self.next = next % self.capacity;
@@ -167,8 +287,8 @@ impl ReplayBuffer {
         for _ in 0..size {
             let i = rng.random_range(0..self.len);
             batch.indices.push(i);
-            batch.observations.extend_from_slice(&self.observations[i * o..(i + 1) * o]);
-            batch.next_observations.extend_from_slice(&self.next_observations[i * o..(i + 1) * o]);
+            self.observations.append_to(i * o..(i + 1) * o, &mut batch.observations);
+            self.next_observations.append_to(i * o..(i + 1) * o, &mut batch.next_observations);
             batch.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             batch.rewards.push(self.rewards[i]);
             batch.terminations.push(self.terminations[i]);
@@ -222,6 +342,39 @@ mod tests {
         assert_eq!(buffer.len(), 2);
         let arrays = buffer.to_arrays();
         let rewards = arrays.iter().find(|a| a.name == "rewards").unwrap().values;
-        assert_eq!(rewards, [1.0, 3.0]);
+        assert!(matches!(rewards, SavedValues::F32([1.0, 3.0])), "{rewards:?}");
+    }
+
+    /// Pixel observations go in as bytes and come out as the same `f32` values, a quarter of the memory,
+    /// and a saved buffer of bytes restores into a fresh one.
+    #[test]
+    fn pixel_observations_are_stored_as_bytes_exactly() {
+        let mut buffer = ReplayBuffer::for_pixels(4, 3, 1);
+        buffer.push(&[0.0, 17.0, 255.0], &[2.0], 1.0, &[254.0, 1.0, 128.0], false);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut batch = Batch::default();
+        buffer.sample(2, &mut rng, &mut batch);
+        assert_eq!(batch.observations, [0.0, 17.0, 255.0, 0.0, 17.0, 255.0]);
+        assert_eq!(batch.next_observations[..3], [254.0, 1.0, 128.0]);
+        assert_eq!(ReplayBuffer::bytes_needed(4, 3, 1, true), 4 * (2 * 3 + 3 * 4));
+        assert_eq!(ReplayBuffer::bytes_needed(4, 3, 1, false), 4 * (2 * 3 * 4 + 3 * 4));
+
+        let arrays: Vec<(String, ArrayValues)> = buffer
+            .to_arrays()
+            .into_iter()
+            .map(|a| {
+                let values = match a.values {
+                    SavedValues::F32(v) => ArrayValues::F32(v.to_vec()),
+                    SavedValues::U8(v) => ArrayValues::U8(v.to_vec()),
+                };
+                (a.name.to_string(), values)
+            })
+            .collect();
+        assert!(matches!(arrays[0].1, ArrayValues::U8(_)), "observations are saved as bytes");
+        let mut restored = ReplayBuffer::for_pixels(4, 3, 1);
+        restored.restore(&arrays, buffer.write_position()).unwrap();
+        restored.sample(1, &mut rng, &mut batch);
+        assert_eq!(batch.next_observations, [254.0, 1.0, 128.0]);
+        assert_eq!(batch.actions, [2.0]);
     }
 }

@@ -56,8 +56,9 @@ fn train(config: &Config) -> Result<()> {
     run::check_batch_fits(hp.batch_size, hp.buffer_size)?;
     let (obs_dim, action_dim) = (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
     // The replay ring and its discounts, checked against this machine's memory before anything is built.
-    let replay_bytes = ReplayBuffer::bytes_needed(hp.buffer_size as usize, obs_dim, action_dim)
-        + 4 * hp.buffer_size;
+    let replay_bytes =
+        ReplayBuffer::bytes_needed(hp.buffer_size as usize, obs_dim, action_dim, false)
+            + 4 * hp.buffer_size;
     envs::memory::reserve(
         "the replay buffer (--buffer-size)",
         replay_bytes,

@@ -197,7 +197,7 @@ mod tests {
         // Episode 2: one step that terminates.
         collector.push(&mut buffer, (&[10.0], &[0.0], 16.0), &[11.0], true, true);
         let arrays = buffer.ring.to_arrays();
-        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_vec();
+        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_f32();
         assert_eq!(get("observations"), [0.0, 1.0, 2.0, 3.0, 10.0]);
         assert_eq!(get("rewards"), [1.0 + 1.0 + 1.0, 2.0 + 2.0 + 2.0, 4.0 + 4.0, 8.0, 16.0]);
         assert_eq!(get("next_observations"), [3.0, 4.0, 4.0, 4.0, 11.0]);
@@ -214,7 +214,7 @@ mod tests {
         collector.push(&mut buffer, (&[1.0], &[0.0], 2.0), &[2.0], false, false);
         collector.end_before_interrupted_step(&mut buffer, &[2.0]);
         let arrays = buffer.ring.to_arrays();
-        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_vec();
+        let get = |name: &str| arrays.iter().find(|a| a.name == name).unwrap().values.to_f32();
         assert_eq!(get("observations"), [0.0, 1.0]);
         assert_eq!(get("rewards"), [1.0 + 1.0, 2.0]);
         assert_eq!(get("next_observations"), [2.0, 2.0]);

@@ -1,5 +1,7 @@
 //! Atari through the binaries (built with `--features atari`): ppo trains its CNN policy on Breakout and
-//! logs whole-game scores, test mode plays the saved model, and the MLP algorithms refuse images clearly.
+//! logs whole-game scores, test mode plays the saved model; dqn trains its CNN Q network from a replay
+//! buffer of byte frames, which a checkpoint keeps as bytes and `--resume` restores; the MLP algorithms
+//! refuse images clearly.
 #![cfg(feature = "atari")]
 
 use rlx_tests::{binary, progress, test_mode_returns};
@@ -52,8 +54,72 @@ fn ppo_trains_a_cnn_on_breakout_logs_game_scores_and_tests_the_model() {
 }
 
 #[test]
+fn dqn_trains_a_cnn_on_breakout_from_byte_frames_and_resumes() {
+    let runs = runs_dir("dqn-breakout");
+    let dqn = |args: &[&str]| {
+        let output = Command::new(binary("dqn", "dqn")).args(args).output().unwrap();
+        let stdout = String::from_utf8_lossy(&output.stdout).to_string();
+        assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+        stdout
+    };
+    dqn(&[
+        "--env",
+        "ALE/Breakout-v5",
+        "--seed",
+        "1",
+        "--total-timesteps",
+        "700",
+        "--buffer-size",
+        "2000",
+        "--learning-starts",
+        "400",
+        "--batch-size",
+        "16",
+        "--save-replay-buffer",
+        "--runs-dir",
+        runs.to_str().unwrap(),
+        "--run-name",
+        "run",
+    ]);
+    let table = progress(&runs);
+    let nr_updates: Vec<f64> = table["steps/nr_updates"]
+        .iter()
+        .filter(|r| !r.is_empty())
+        .map(|r| r.parse().unwrap())
+        .collect();
+    assert!(
+        nr_updates.last().copied().unwrap_or(0.0) >= 50.0,
+        "the CNN was trained: {nr_updates:?}"
+    );
+    // 700 transitions of two 4x84x84 frame stacks: 39.5 MB as bytes, 158 MB as f32.
+    let run_dir = runs.join("placeholder/placeholder/run");
+    let saved =
+        std::fs::metadata(run_dir.join("models/latest/replay_buffer.safetensors")).unwrap().len();
+    let pixel_bytes = 700 * 2 * 4 * 84 * 84;
+    assert!(saved > pixel_bytes && saved < pixel_bytes + 1_000_000, "{saved} bytes saved");
+
+    let stdout = dqn(&["--resume", run_dir.to_str().unwrap(), "--total-timesteps", "800"]);
+    assert!(stdout.contains("restored with 700 transitions"), "{stdout}");
+    let steps = &progress(&runs)["global_step"];
+    assert_eq!(steps.last().map(String::as_str), Some("800"), "{steps:?}");
+
+    let model = run_dir.join("models/latest");
+    let stdout = dqn(&[
+        "--mode",
+        "test",
+        "--load-model",
+        model.to_str().unwrap(),
+        "--nr-test-episodes",
+        "1",
+    ]);
+    let scores = test_mode_returns(&stdout);
+    assert!(scores.len() == 1 && scores[0].fract() == 0.0 && scores[0] >= 0.0, "{stdout}");
+    std::fs::remove_dir_all(runs).unwrap();
+}
+
+#[test]
 fn mlp_algorithms_refuse_image_observations_by_name() {
-    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "dqn", "mpo", "espo"] {
+    for algorithm in ["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "mpo", "espo"] {
         let output = Command::new(binary(algorithm, algorithm))
             .args(["--env", "ALE/Pong-v5", "--total-timesteps", "10", "--save-model", "false"])
             .args(["--runs-dir", runs_dir(algorithm).to_str().unwrap()])

@@ -1,6 +1,6 @@
 //! `dqn` run as a user runs it: CartPole-v1 solved with fixed seeds and the saved model tested, the same
 //! seed giving the same progress.csv, a run resumed with its counters, and clear errors for what DQN
-//! cannot take (box actions, image observations).
+//! cannot take (box actions, bad flags). Atari (the CNN, byte frames) is in atari.rs.
 
 use rlx_tests::{binary, progress, test_mode_returns};
 use std::collections::BTreeMap;

@@ -109,6 +109,23 @@ impl NatureCnn {
         let y = self.hidden.apply(&y, frozen)?.relu()?;
         self.output.apply(&y, frozen)
     }
+    /// A copy whose weights are separate variables (a target network).
+    pub fn duplicate(&self) -> candle_core::Result<NatureCnn> {
+        let copy = |var: &Var| Var::from_tensor(&var.as_tensor().copy()?);
+        let mut convs = Vec::new();
+        for conv in &self.convs {
+            convs.push(Conv {
+                weight: copy(&conv.weight)?,
+                bias: copy(&conv.bias)?,
+                shape: conv.shape,
+            });
+        }
+        let linear = |layer: &Linear| -> candle_core::Result<Linear> {
+            Ok(Linear::from_vars(&[copy(&layer.weight)?, copy(&layer.bias)?]))
+        };
+        Ok(NatureCnn { convs, hidden: linear(&self.hidden)?, output: linear(&self.output)? })
+    }
+
     pub fn vars(&self) -> Vec<Var> {
         let mut vars: Vec<Var> =
             self.convs.iter().flat_map(|c| [c.weight.clone(), c.bias.clone()]).collect();

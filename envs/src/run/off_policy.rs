@@ -43,7 +43,8 @@ impl OffPolicyEnv {
         OffPolicyEnv::with_actions(vec_env, spec, action_space, seed, sizes)
     }
 
-    /// [`OffPolicyEnv::new`] for discrete actions (DQN): refuses box actions by name.
+    /// [`OffPolicyEnv::new`] for discrete actions (DQN): refuses box actions by name, takes image
+    /// observations too (their buffer stores pixels as bytes).
     pub fn discrete(
         env: &EnvArgs,
         seed: u64,
@@ -52,7 +53,6 @@ impl OffPolicyEnv {
     ) -> Result<OffPolicyEnv> {
         let vec_env = env.make_vec(seed)?;
         let spec = vec_env.spec().clone();
-        crate::require_vector_observations(&spec, algorithm)?;
         crate::require_action_space(&spec, crate::SpaceKind::Discrete, algorithm)?;
         let action_space = ActionSpace::of(&spec, algorithm)?;
         OffPolicyEnv::with_actions(vec_env, spec, action_space, seed, sizes)
@@ -68,13 +68,18 @@ impl OffPolicyEnv {
         check_batch_fits(batch_size, buffer_size)?;
         let (obs_dim, action_dim, nr_envs) =
             (spec.observation_space.flat_dim(), action_space.width(), vec_env.nr_envs());
+        let pixels = matches!(spec.observation_space, crate::Space::Image { .. });
+        let capacity = buffer_size as usize;
         crate::memory::reserve(
             &format!("the replay buffer (--buffer-size {buffer_size} of {obs_dim} observations and {action_dim} actions)"),
-            ReplayBuffer::bytes_needed(buffer_size as usize, obs_dim, action_dim),
+            ReplayBuffer::bytes_needed(capacity, obs_dim, action_dim, pixels),
             "lower --buffer-size",
         )?;
         Ok(OffPolicyEnv {
-            buffer: ReplayBuffer::new(buffer_size as usize, obs_dim, action_dim),
+            buffer: match pixels {
+                true => ReplayBuffer::for_pixels(capacity, obs_dim, action_dim),
+                false => ReplayBuffer::new(capacity, obs_dim, action_dim),
+            },
             observations: vec![0.0; nr_envs * obs_dim],
             policy_actions: vec![0.0; nr_envs * action_dim],
             env_actions: vec![0.0; nr_envs * action_dim],
