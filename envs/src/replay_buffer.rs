@@ -188,9 +188,6 @@ impl ReplayBuffer {
         self.len = (self.len + 1).min(self.capacity);
     }
 
-    /// Stores every env copy's transition of one vector step: copy `i` went from `observations` row `i`
-    /// with `actions` row `i` to `step.next_observations` row `i` (its true next observation, also where
-    /// the episode ended and the copy was reset, so a truncated episode bootstraps from where it ended).
     /// The memory `capacity` transitions take (observation, next observation, action, reward, termination),
     /// with observations of `f32` values or, for `pixels`, of bytes.
     pub fn bytes_needed(capacity: usize, obs_dim: usize, action_dim: usize, pixels: bool) -> u64 {
@@ -198,6 +195,9 @@ impl ReplayBuffer {
         capacity as u64 * (2 * obs_dim as u64 * observation_bytes + (action_dim as u64 + 2) * 4)
     }
 
+    /// Stores every env copy's transition of one vector step: copy `i` went from `observations` row `i`
+    /// with `actions` row `i` to `step.next_observations` row `i` (its true next observation, also where
+    /// the episode ended and the copy was reset, so a truncated episode bootstraps from where it ended).
     pub fn push_vector_step(&mut self, observations: &[f32], actions: &[f32], step: &VecStep) {
         let (o, a) = (self.obs_dim, self.action_dim);
         // An interrupted step (a socket client's disconnect) is no transition: nothing to store.
