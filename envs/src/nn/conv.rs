@@ -97,47 +97,39 @@ pub struct ConvRelu {
 }
 
 impl ConvRelu {
-    /// The (filters, patch) weight matrix whose columns follow the patch rows' order.
-    fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
-        let ConvShape { channels, filters, kernel, .. } = self.shape;
+    /// Where column `p` of a patch row sits within one filter's weights in PyTorch's (channels, ky, kx)
+    /// layout: the same place for a channels-first input, reordered from (ky, kx, channels) otherwise.
+    fn pytorch_offset(&self, p: usize) -> usize {
+        let ConvShape { channels, kernel, .. } = self.shape;
         match self.input_layout {
-            ImageLayout::ChannelsFirst => w.to_vec(),
-            ImageLayout::ChannelsLast => {
-                // (filters, channels, ky, kx) -> (filters, ky, kx, channels)
-                let mut reordered = vec![0.0; w.len()];
-                let per_filter = self.shape.patch_len();
-                for f in 0..filters {
-                    for c in 0..channels {
-                        for k in 0..kernel * kernel {
-                            reordered[f * per_filter + k * channels + c] =
-                                w[f * per_filter + c * kernel * kernel + k];
-                        }
-                    }
-                }
-                reordered
-            }
+            ImageLayout::ChannelsFirst => p,
+            ImageLayout::ChannelsLast => (p % channels) * kernel * kernel + p / channels,
         }
     }
 
-    /// A weight gradient in the patch rows' order back to PyTorch's layout.
-    fn weight_layout(&self, matrix: Vec<f32>) -> Vec<f32> {
-        let ConvShape { channels, filters, kernel, .. } = self.shape;
-        match self.input_layout {
-            ImageLayout::ChannelsFirst => matrix,
-            ImageLayout::ChannelsLast => {
-                let mut w = vec![0.0; matrix.len()];
-                let per_filter = self.shape.patch_len();
-                for f in 0..filters {
-                    for c in 0..channels {
-                        for k in 0..kernel * kernel {
-                            w[f * per_filter + c * kernel * kernel + k] =
-                                matrix[f * per_filter + k * channels + c];
-                        }
-                    }
-                }
-                w
+    /// The (filters, patch) weight matrix whose columns follow the patch rows' order.
+    fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
+        let patch = self.shape.patch_len();
+        let mut matrix = vec![0.0; w.len()];
+        for (row, filter) in matrix.chunks_exact_mut(patch).zip(w.chunks_exact(patch)) {
+            for (p, value) in row.iter_mut().enumerate() {
+                *value = filter[self.pytorch_offset(p)];
             }
         }
+        matrix
+    }
+
+    /// A transposed weight gradient (patch x filters, the patch rows' order) in PyTorch's layout.
+    fn weight_gradient(&self, dw_t: &[f32]) -> Vec<f32> {
+        let (patch, filters) = (self.shape.patch_len(), self.shape.filters);
+        let mut dw = vec![0.0; dw_t.len()];
+        for (p, row) in dw_t.chunks_exact(filters).enumerate() {
+            let offset = self.pytorch_offset(p);
+            for (f, &g) in row.iter().enumerate() {
+                dw[f * patch + offset] = g;
+            }
+        }
+        dw
     }
 
     /// The patch rows of `images` (whole images, one after another) into `cols`.
@@ -434,15 +426,7 @@ impl ConvRelu {
         );
         dw.iter_mut().zip(&dw_second).for_each(|(a, b)| *a += b);
         db.iter_mut().zip(&db_second).for_each(|(a, b)| *a += b);
-        // (patch x filters) -> the (filters x patch) weight matrix -> PyTorch's layout.
-        let patch = self.shape.patch_len();
-        let mut matrix = vec![0.0; dw.len()];
-        for (p, row) in dw.chunks_exact(filters).enumerate() {
-            for (f, &g) in row.iter().enumerate() {
-                matrix[f * patch + p] = g;
-            }
-        }
-        (dx, self.weight_layout(matrix), db)
+        (dx, self.weight_gradient(&dw), db)
     }
 }
 

@@ -616,12 +616,14 @@ impl ActorCritic {
     pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
         // Two CNN passes (tens of millions of multiply-adds each) run side by side on the update's two
         // threads; an MLP's pass is shorter than handing it to another thread.
-        let (sample, values) = match (&self.policy.net, super::update_has_two_threads()) {
-            (Torso::Cnn(_), true) => super::on_two_threads(
+        let (sample, values) = match &self.policy.net {
+            Torso::Cnn(_) => super::side_by_side(
                 || self.policy.act(observations, self.obs_dim, rng),
                 || self.values(observations),
             ),
-            _ => (self.policy.act(observations, self.obs_dim, rng), self.values(observations)),
+            Torso::Mlp(_) => {
+                (self.policy.act(observations, self.obs_dim, rng), self.values(observations))
+            }
         };
         let (sample, values) = (sample?, values?);
         Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
