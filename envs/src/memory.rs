@@ -66,6 +66,26 @@ pub fn reserve(what: &str, bytes: u64, fix: &str) -> Result<()> {
     Ok(())
 }
 
+/// mimalloc's `mi_option_purge_delay` (its position in `mi_option_t`, mimalloc.h v3, which
+/// libmimalloc-sys's bindings do not name): how long freed memory is kept before it is returned to the OS.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// How long the algorithm binaries' allocator (mimalloc) keeps freed memory before returning it to the OS:
+/// longer than an update's alloc-and-free cycle (an Atari PPO iteration's rollout and update take seconds),
+/// short enough that a one-off spike (a checkpoint's replay buffer being restored) goes back within minutes
+/// (mimalloc waits 10 times as long for memory of its arenas, where large blocks live).
+const KEEP_FREED_MILLISECONDS: std::ffi::c_long = 10_000;
+
+/// Keeps freed memory for [`KEEP_FREED_MILLISECONDS`] instead of mimalloc's 10 ms. Every update frees and
+/// reallocates the same tens of megabytes of activations and gradients; returned to the OS after 10 ms,
+/// each reuse faulted them back in a page at a time, zeroed (180k page faults in a run of 18 Atari PPO
+/// minibatch steps, 15-20% of their time: BENCHMARKS.md, "Atari PPO training speed"). A no-op for a binary whose
+/// global allocator is not mimalloc.
+pub fn keep_freed_memory() {
+    // SAFETY: mi_option_set only writes the option's value; any value is valid for this option.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, KEEP_FREED_MILLISECONDS) };
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -97,7 +97,9 @@ pub fn exit_on_error(result: Result<()>) {
 /// Sets the threads of an update (`None`: one per core): wide matmuls split over them
 /// ([`crate::nn::set_matmul_threads`]); candle's own ops and rayon's global pool get one. Called before the
 /// first tensor op: unset, candle re-reads /proc/cpuinfo on every matmul (ten times slower at these sizes).
+/// Also keeps the allocator's freed memory for the next update ([`crate::memory::keep_freed_memory`]).
 pub fn set_threads(threads: Option<u64>) {
+    crate::memory::keep_freed_memory();
     std::env::set_var("RAYON_NUM_THREADS", "1");
     std::env::set_var("CANDLE_NUM_THREADS", "1");
     crate::nn::set_matmul_threads(match threads {
