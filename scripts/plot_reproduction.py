@@ -222,11 +222,12 @@ def main():
     report += ["## Relative speed", "", "![relative speed](FIGURES/relative_speed.png)", "",
                f"Steps/s from {how}; one run per core, each single-threaded.", ""] + rows + [""]
 
-    # 3. Beyond the paper: every rlx-rs algorithm on Hopper-v5.
-    figure, axis = plt.subplots(figsize=(7, 4))
-    rows = ["| algorithm | steps | seeds | final return, mean +- std |", "|---|---|---|---|"]
-    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive"]
-    for algo, colour in zip(["sac", "tqc", "redq", "droq", "aqe", "td3", "mpo", "ppo", "espo"], palette):
+    # 3. Beyond the paper: every rlx-rs algorithm on Hopper-v5, and dqn (discrete actions) on CartPole-v1.
+    figure, (axis, discrete_axis) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [5, 2]})
+    rows = ["| algorithm | env | steps | seeds | final return, mean +- std |", "|---|---|---|---|---|"]
+    palette = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray",
+               "tab:olive", "tab:cyan"]
+    for algo, colour in zip(["sac", "tqc", "redq", "droq", "aqe", "td3", "crossq", "mpo", "ppo", "espo"], palette):
         found = curves(folder, f"beyond-{algo}-Hopper-v5")
         if found is None:
             continue
@@ -236,19 +237,33 @@ def main():
         scaled = [s * off_steps / budget_steps for s in steps]
         band(axis, scaled, runs, f"{algo} ({budget_steps} steps)", colour)
         finals = final_returns(runs, steps)
-        rows.append(f"| {algo} | {budget_steps} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
+        rows.append(f"| {algo} | Hopper-v5 | {budget_steps} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
                     f"{statistics.pstdev(finals):.0f} |")
-    axis.set_title("Hopper-v5, every rlx-rs algorithm (on-policy x-axis scaled to its budget)")
+    axis.set_title("Hopper-v5 (on-policy x-axis scaled to its budget)")
     axis.set_xlabel("off-policy env steps")
     axis.set_ylabel("training episode return")
     axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
+    axis.legend(fontsize=7)
+    found = curves(folder, "beyond-dqn-CartPole-v1")
+    if found is not None:
+        steps, runs = found
+        band(discrete_axis, steps, runs, "dqn", "tab:blue")
+        finals = final_returns(runs, steps)
+        rows.append(f"| dqn | CartPole-v1 | {steps[-1]} | {len(runs)} | {statistics.fmean(finals):.0f} +- "
+                    f"{statistics.pstdev(finals):.0f} |")
+        discrete_axis.legend(fontsize=7)
+    discrete_axis.set_title("CartPole-v1 (discrete actions)")
+    discrete_axis.set_xlabel("env steps")
+    discrete_axis.grid(alpha=0.3)
+    figure.suptitle("Every rlx-rs algorithm")
     figure.tight_layout()
     figure.savefig(os.path.join(folder, "beyond_the_paper.png"), dpi=100)
     report += ["## Beyond the paper", "", "![beyond the paper](FIGURES/beyond_the_paper.png)", "",
-               "RL-X's defaults at 64 hidden units; PPO and ESPO with the paper's PPO configuration. "
-               f"Off-policy runs take {off_steps} steps and on-policy ones {on_steps} (10x, as on-policy methods "
-               "need); the table ranks how fast each learns within its budget, not where it ends up.", ""] + rows + [""]
+               "RL-X's defaults at 64 hidden units (crossq's critics too, where RL-X's are 2048 wide); PPO and "
+               f"ESPO with the paper's PPO configuration. Off-policy runs take {off_steps} steps and on-policy ones "
+               f"{on_steps} (10x, as on-policy methods need); the table ranks how fast each learns within its "
+               "budget, not where it ends up. dqn, the one algorithm for discrete actions, runs CartPole-v1 with "
+               "the CartPole configuration of its tests (at 64 units).", ""] + rows + [""]
 
     # The machine, versions and commands.
     cpu = command_output(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"]) or platform.processor()
