@@ -4,7 +4,7 @@
 //! a policy loss through the categorical head and a value loss, each minimised, side by side as in ppo. Acting is one sampled
 //! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass.
 //!
-//! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS]`
+//! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS] [ACTING_PASSES]`
 
 use candle_core::Tensor;
 use envs::nn::{batch, side_by_side, ActorCritic};
@@ -21,6 +21,7 @@ fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let threads: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(2);
     let steps: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(16);
+    let acting_passes: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(128);
     envs::run::set_threads(Some(threads));
     let (image, actions, minibatch) = ([4, 84, 84], 4, 256);
     let obs_dim = image.iter().product::<usize>();
@@ -74,10 +75,10 @@ fn main() -> anyhow::Result<()> {
     }
     let step_seconds = started.elapsed().as_secs_f64() / steps as f64;
     let started = Instant::now();
-    for _ in 0..128 {
+    for _ in 0..acting_passes {
         agent.act(acting_frames, &mut rng)?;
     }
-    let acting_seconds = started.elapsed().as_secs_f64() / 128.0;
+    let acting_seconds = started.elapsed().as_secs_f64() / acting_passes as f64;
     println!(
         "{{\"threads\": {threads}, \"minibatch_step_seconds\": {step_seconds:.4}, \"acting_pass_seconds\": {acting_seconds:.5}}}"
     );
