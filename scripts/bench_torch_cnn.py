@@ -6,7 +6,7 @@ minibatch step is the clipped surrogate loss with an entropy bonus plus the valu
 torsos, global-norm clipping, and one Adam step each. Acting is the policy's and critic's forward pass on 8
 observations with no graph. Prints JSON: seconds per minibatch step and per acting pass.
 
-Usage: bench_torch_cnn.py THREADS [MINIBATCH_STEPS] [ACTIONS]
+Usage: bench_torch_cnn.py THREADS [MINIBATCH_STEPS] [ACTIONS] [ACTING_PASSES]
 """
 
 import json
@@ -37,6 +37,7 @@ def main() -> None:
     threads = int(sys.argv[1])
     steps = int(sys.argv[2]) if len(sys.argv) > 2 else 16
     actions = int(sys.argv[3]) if len(sys.argv) > 3 else 4
+    acting_passes = int(sys.argv[4]) if len(sys.argv) > 4 else 1024
     torch.set_num_threads(threads)
     torch.manual_seed(1)
     policy, critic = nature_cnn(actions), nature_cnn(1)
@@ -83,9 +84,9 @@ def main() -> None:
         minibatch_step()
     step_seconds = (time.perf_counter() - start) / steps
     start = time.perf_counter()
-    for _ in range(128):
+    for _ in range(acting_passes):
         acting_pass()
-    acting_seconds = (time.perf_counter() - start) / 128
+    acting_seconds = (time.perf_counter() - start) / acting_passes
     print(json.dumps({"threads": threads, "minibatch_step_seconds": step_seconds,
                       "acting_pass_seconds": acting_seconds}))
 

@@ -21,7 +21,7 @@ fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let threads: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(2);
     let steps: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(16);
-    let acting_passes: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(128);
+    let acting_passes: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(1024);
     envs::run::set_threads(Some(threads));
     let (image, actions, minibatch) = ([4, 84, 84], 4, 256);
     let obs_dim = image.iter().product::<usize>();
