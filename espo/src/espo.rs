@@ -83,18 +83,31 @@ pub fn update(
         let advantages = Tensor::from_slice(&minibatch.advantages, n, obs.device())?;
         let returns = Tensor::from_slice(&minibatch.returns, n, obs.device())?;
 
-        // Policy: maximise ratio A, plus the entropy bonus.
-        let evaluation = agent.policy.evaluate(&obs, &actions)?;
-        let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
-        let ratio = log_ratio.exp()?;
-        let policy_gradient_loss = surrogate_loss(&ratio, &advantages)?;
-        // RL-X logs the entropy itself as `loss/entropy_loss`; the loss term is its negative.
-        let entropy = evaluation.entropy.mean_all()?;
-        let policy_loss = (&policy_gradient_loss - (&entropy * hp.entropy_coef)?)?;
-        let policy_grad_norm = agent.policy_optimizer.minimize(&policy_loss)?;
-
-        let critic_loss = critic_loss(&agent.critic.forward(&obs)?, &returns, hp.critic_coef)?;
-        let critic_grad_norm = agent.critic_optimizer.minimize(&critic_loss)?;
+        // The policy's and the critic's steps share nothing: with two update threads they run side by
+        // side (as in ppo).
+        let (policy, policy_optimizer) = (&agent.policy, &mut agent.policy_optimizer);
+        let (critic, critic_optimizer) = (&agent.critic, &mut agent.critic_optimizer);
+        let (policy_step, critic_step) = envs::nn::side_by_side(
+            || -> Result<_> {
+                // Policy: maximise ratio A, plus the entropy bonus.
+                let evaluation = policy.evaluate(&obs, &actions)?;
+                let log_ratio = (&evaluation.log_prob - &old_log_probs)?;
+                let ratio = log_ratio.exp()?;
+                let policy_gradient_loss = surrogate_loss(&ratio, &advantages)?;
+                // RL-X logs the entropy itself as `loss/entropy_loss`; the loss term is its negative.
+                let entropy = evaluation.entropy.mean_all()?;
+                let policy_loss = (&policy_gradient_loss - (&entropy * hp.entropy_coef)?)?;
+                let policy_grad_norm = policy_optimizer.minimize(&policy_loss)?;
+                Ok((policy_gradient_loss, entropy, ratio, log_ratio, policy_grad_norm))
+            },
+            || -> Result<_> {
+                let critic_loss = critic_loss(&critic.forward(&obs)?, &returns, hp.critic_coef)?;
+                let critic_grad_norm = critic_optimizer.minimize(&critic_loss)?;
+                Ok((critic_loss, critic_grad_norm))
+            },
+        );
+        let (policy_gradient_loss, entropy, ratio, log_ratio, policy_grad_norm) = policy_step?;
+        let (critic_loss, critic_grad_norm) = critic_step?;
 
         // The stopping statistic and the KL estimate (r - 1) - log r, from the pre-step ratio.
         let (ratios, log_ratios): (Vec<f32>, Vec<f32>) = (ratio.to_vec1()?, log_ratio.to_vec1()?);
