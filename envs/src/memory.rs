@@ -77,10 +77,10 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 const KEEP_FREED_MILLISECONDS: std::ffi::c_long = 10_000;
 
 /// Keeps freed memory for [`KEEP_FREED_MILLISECONDS`] instead of mimalloc's 10 ms. Every update frees and
-/// reallocates the same tens of megabytes of activations and gradients; returned to the OS after 10 ms,
-/// each reuse faulted them back in a page at a time, zeroed (180k page faults in a run of 18 Atari PPO
-/// minibatch steps, 15-20% of their time: BENCHMARKS.md, "Atari PPO training speed"). A no-op for a binary whose
-/// global allocator is not mimalloc.
+/// reallocates the same tens of megabytes of activations and gradients; returned to the OS after 10 ms, each
+/// reuse faulted them back in a page at a time, zeroed, which made an Atari PPO minibatch step markedly
+/// slower (BENCHMARKS.md, "Atari PPO training speed"). A no-op for a binary whose global allocator is not
+/// mimalloc.
 pub fn keep_freed_memory() {
     // SAFETY: mi_option_set only writes the option's value; any value is valid for this option.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, KEEP_FREED_MILLISECONDS) };

@@ -110,8 +110,8 @@ impl ConvRelu {
     /// The (filters, patch) weight matrix whose columns follow the patch rows' order.
     fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
         let patch = self.shape.patch_len();
-        // The offsets once, not once per filter: their integer divisions made this reordering ~10% of an
-        // 8-frame acting pass.
+        // The offsets once, not once per filter: their integer divisions, per weight, showed in an acting
+        // pass's profile.
         let offsets: Vec<usize> = (0..patch).map(|p| self.pytorch_offset(p)).collect();
         let mut matrix = vec![0.0; w.len()];
         for (row, filter) in matrix.chunks_exact_mut(patch).zip(w.chunks_exact(patch)) {

@@ -38,8 +38,8 @@ impl CustomOp3 for FusedLinear {
         }
         let op = self.name();
         let (x, w, b) = (f32_slice(op, x, xl)?, f32_slice(op, w, wl)?, f32_slice(op, b, bl)?);
-        // Start every row at the bias, then accumulate x W on top. (Row by row: an iterator that cycles
-        // over the bias went element by element, 16% of an MPO update at 256 units.)
+        // Start every row at the bias, then accumulate x W on top. Row by row, as whole-slice copies: an
+        // iterator cycling over the bias goes element by element (it was a sixth of an MPO update).
         let mut y: Vec<f32> = Vec::with_capacity(rows * outputs);
         for _ in 0..rows {
             y.extend_from_slice(b);
