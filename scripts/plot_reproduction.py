@@ -263,7 +263,7 @@ def main():
                f"ESPO with the paper's PPO configuration. Off-policy runs take {off_steps} steps and on-policy ones "
                f"{on_steps} (10x, as on-policy methods need); the table ranks how fast each learns within its "
                "budget, not where it ends up. dqn, the one algorithm for discrete actions, runs CartPole-v1 with "
-               "the CartPole configuration of its tests (at 64 units).", ""] + rows + [""]
+               "the CartPole configuration of its tests (256 units).", ""] + rows + [""]
 
     # The machine, versions and commands.
     cpu = command_output(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"]) or platform.processor()
