@@ -270,7 +270,9 @@ def main():
     versions = command_output([sys.executable, "-m", "pip", "freeze"]).splitlines()
     wanted = ("stable-baselines3", "torch", "gymnasium", "mujoco", "numpy")
     report += ["## Machine, versions, commands", "",
-               f"- CPU: {cpu.strip()} ({os.cpu_count()} cores); {platform.platform()}",
+               f"- CPU this report was rendered on: {cpu.strip()} ({os.cpu_count()} cores); {platform.platform()} "
+               "(runs kept from an earlier invocation may have run on another machine: see their dates in "
+               "BENCHMARKS.md)",
                f"- {command_output(['rustc', '--version'])}; Python {platform.python_version()}; "
                + ", ".join(v for v in versions if v.lower().replace("_", "-").startswith(wanted)),
                f"- `scripts/reproduce --budget {budget}` ({seeds} seeds), which runs:", ""]
