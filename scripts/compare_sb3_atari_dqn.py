@@ -55,19 +55,17 @@ class IntervalScores(BaseCallback):
 
 
 def save(model, curve_path, state_dir):
-    # Each file written aside and renamed, the model last: a kill leaves the previous model whole, and a
-    # model is only loaded with the buffer and curve of its own step (the step is in their names).
+    # Model, buffer and curve each named by their step; the `step` file, renamed into place last, says which
+    # set is whole: a kill at any point leaves the previous set named by it. Older sets are removed after.
     step = model.num_timesteps
-    model.save_replay_buffer(os.path.join(state_dir, f"buffer-{step}.tmp.pkl"))
-    os.replace(os.path.join(state_dir, f"buffer-{step}.tmp.pkl"), os.path.join(state_dir, f"buffer-{step}.pkl"))
+    model.save_replay_buffer(os.path.join(state_dir, f"buffer-{step}.pkl"))
     shutil.copy(curve_path, os.path.join(state_dir, f"curve-{step}.csv"))
-    model.save(os.path.join(state_dir, "model.tmp.zip"))
-    os.replace(os.path.join(state_dir, "model.tmp.zip"), os.path.join(state_dir, "model.zip"))
+    model.save(os.path.join(state_dir, f"model-{step}.zip"))
     with open(os.path.join(state_dir, "step.tmp"), "w") as file:
         file.write(str(step))
     os.replace(os.path.join(state_dir, "step.tmp"), os.path.join(state_dir, "step"))
-    for name in os.listdir(state_dir):  # older buffers and curves
-        if name.split("-")[0] in ("buffer", "curve") and not name.startswith((f"buffer-{step}.", f"curve-{step}.")):
+    for name in os.listdir(state_dir):
+        if name.split("-")[0] in ("buffer", "curve", "model") and name.split("-")[1].split(".")[0] != str(step):
             os.remove(os.path.join(state_dir, name))
 
 
@@ -83,7 +81,7 @@ def main():
     step_file = os.path.join(state_dir, "step")
     if os.path.exists(step_file):
         step = open(step_file).read().strip()
-        model = DQN.load(os.path.join(state_dir, "model.zip"), env=env, device="cpu")
+        model = DQN.load(os.path.join(state_dir, f"model-{step}.zip"), env=env, device="cpu")
         model.load_replay_buffer(os.path.join(state_dir, f"buffer-{step}.pkl"))
         shutil.copy(os.path.join(state_dir, f"curve-{step}.csv"), curve_path)
     else:
