@@ -239,35 +239,38 @@ impl CustomOp3 for Normalise {
                         dscale[j] += g_row[j] * (x_row[j] - self.center[j]) * self.inv_std[j];
                     }
                 }
+                let gain: Vec<f32> =
+                    (0..features).map(|j| scale_values[j] * self.inv_std[j]).collect();
                 let dx = x_track.then(|| {
                     let mut dx = vec![0.0f32; x.len()];
-                    let rows = (x.len() / features.max(1)).max(1) as f32;
-                    // dx = scale inv_std (g - mean(g) + c (x - mu) mean(g)) - (x - mu) scale dscale / (N r^2 D^2)
-                    let (mean_g, slope): (Vec<f32>, Vec<f32>) = (0..features)
-                        .map(|j| {
-                            let mean_g = dbias[j] / rows;
-                            let slope = match &self.batch {
-                                Some(b) => {
-                                    b.correction[j] * mean_g * scale_values[j] * self.inv_std[j]
-                                        - scale_values[j] * dscale[j] * b.variance_term[j]
+                    let rows = dx.chunks_exact_mut(features).zip(x.chunks_exact(features));
+                    let rows = rows.zip(dy.chunks_exact(features));
+                    match &self.batch {
+                        // Evaluation: the statistics are constants, dx = scale inv_std g.
+                        None => {
+                            for ((dx_row, _), g_row) in rows {
+                                for j in 0..features {
+                                    dx_row[j] = gain[j] * g_row[j];
                                 }
-                                None => 0.0,
-                            };
-                            (if self.batch.is_some() { mean_g } else { 0.0 }, slope)
-                        })
-                        .unzip();
-                    let zeros = vec![0.0f32; features];
-                    let mu = self.batch.as_ref().map_or(&zeros, |b| &b.mean);
-                    let gain: Vec<f32> =
-                        (0..features).map(|j| scale_values[j] * self.inv_std[j]).collect();
-                    for ((dx_row, x_row), g_row) in dx
-                        .chunks_exact_mut(features)
-                        .zip(x.chunks_exact(features))
-                        .zip(dy.chunks_exact(features))
-                    {
-                        for j in 0..features {
-                            dx_row[j] =
-                                gain[j] * (g_row[j] - mean_g[j]) + slope[j] * (x_row[j] - mu[j]);
+                            }
+                        }
+                        // dx = scale inv_std (g - mean(g) + c (x - mu) mean(g))
+                        //      - (x - mu) scale dscale / (N r^2 D^2)
+                        Some(b) => {
+                            let n = (x.len() / features.max(1)).max(1) as f32;
+                            let mean_g: Vec<f32> = dbias.iter().map(|sum| sum / n).collect();
+                            let slope: Vec<f32> = (0..features)
+                                .map(|j| {
+                                    b.correction[j] * mean_g[j] * scale_values[j] * self.inv_std[j]
+                                        - scale_values[j] * dscale[j] * b.variance_term[j]
+                                })
+                                .collect();
+                            for ((dx_row, x_row), g_row) in rows {
+                                for j in 0..features {
+                                    dx_row[j] = gain[j] * (g_row[j] - mean_g[j])
+                                        + slope[j] * (x_row[j] - b.mean[j]);
+                                }
+                            }
                         }
                     }
                     dx
