@@ -37,11 +37,12 @@ impl Conv {
         })
     }
 
-    /// `relu(conv(scale * x) + b)` of rows of flat images in `layout`; rows of channels-last images out.
+    /// `relu(conv(scale * x) + b)` of rows of flat images in `layout`; rows of `output_layout` images out.
     fn apply(
         &self,
         x: &Tensor,
         (layout, scale): (ImageLayout, f32),
+        output_layout: ImageLayout,
         frozen: bool,
     ) -> candle_core::Result<Tensor> {
         let (weight, bias) = (self.weight.as_tensor(), self.bias.as_tensor());
@@ -49,7 +50,8 @@ impl Conv {
             true => (weight.detach(), bias.detach()),
             false => (weight.clone(), bias.clone()),
         };
-        let op = ConvRelu { shape: self.shape, input_layout: layout, input_scale: scale };
+        let op =
+            ConvRelu { shape: self.shape, input_layout: layout, input_scale: scale, output_layout };
         x.contiguous()?.apply_op3(&weight, &bias, op)
     }
 }
@@ -97,15 +99,18 @@ impl NatureCnn {
 
     /// Rows of flat (channels x height x width) frames to outputs.
     pub fn apply(&self, x: &Tensor, frozen: bool) -> candle_core::Result<Tensor> {
-        let rows = x.dim(0)?;
-        let mut y = self.convs[0].apply(x, (ImageLayout::ChannelsFirst, 1.0 / 255.0), frozen)?;
-        for conv in &self.convs[1..] {
-            y = conv.apply(&y, (ImageLayout::ChannelsLast, 1.0), frozen)?;
+        let mut y = x.clone();
+        let mut input = (ImageLayout::ChannelsFirst, 1.0 / 255.0);
+        for (index, conv) in self.convs.iter().enumerate() {
+            // Channels-last between the convolutions; the hidden layer's weights are in PyTorch's flatten
+            // order, so the last convolution hands it channels-first images.
+            let output = match index + 1 == self.convs.len() {
+                true => ImageLayout::ChannelsFirst,
+                false => ImageLayout::ChannelsLast,
+            };
+            y = conv.apply(&y, input, output, frozen)?;
+            input = (ImageLayout::ChannelsLast, 1.0);
         }
-        // The hidden layer's weights are in PyTorch's flatten order, channels first: transpose the last
-        // layer's channels-last output (3136 values a frame, a small copy).
-        let filters = self.convs[self.convs.len() - 1].shape.filters;
-        let y = y.reshape((rows, (), filters))?.transpose(1, 2)?.contiguous()?.flatten_from(1)?;
         let y = self.hidden.apply(&y, frozen)?.relu()?;
         self.output.apply(&y, frozen)
     }

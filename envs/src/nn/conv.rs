@@ -13,8 +13,9 @@
 //! Activations are channels-last (each position's channels adjacent), so a patch row is `kernel` contiguous
 //! copies of `kernel x channels` values; the first layer reads the env's channels-first frames, and `scale`
 //! folds the frames' /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
-//! (checkpoints, orthogonal init); for a channels-last input they are reordered per call, a few thousand
-//! values. A batch's images split into two halves, each on its own thread when the update has two; the split
+//! (checkpoints, orthogonal init); each call reorders them (tens of thousands of values) into the patch
+//! rows' order, transposed. The last layer can hand its output on channels-first, the order in which the
+//! linear layer after it expects PyTorch's flattened images. A batch's images split into two halves, each on its own thread when the update has two; the split
 //! and the chunks do not depend on the thread count, so one thread gives the same bits as two.
 
 use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
@@ -87,13 +88,17 @@ impl ConvShape {
     }
 }
 
-/// `relu(scale * conv(x, W) + b)` for rows of flat images in `input_layout`, channels-last rows out.
+/// `relu(scale * conv(x, W) + b)` for rows of flat images in `input_layout`, rows in `output_layout` out.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvRelu {
     pub shape: ConvShape,
     pub input_layout: ImageLayout,
     /// Multiplies the input (1/255 for raw frames).
     pub input_scale: f32,
+    /// Channels-last to feed another of these layers; channels-first for the last one, whose output a
+    /// linear layer reads in PyTorch's flatten order (transposed here, in a plain loop over a few thousand
+    /// values an image, where candle's strided copy took 3% of an acting pass).
+    pub output_layout: ImageLayout,
 }
 
 impl ConvRelu {
@@ -107,16 +112,19 @@ impl ConvRelu {
         }
     }
 
-    /// The (filters, patch) weight matrix whose columns follow the patch rows' order.
+    /// The weights as a (patch, filters) matrix, its rows in the patch rows' order. Transposed, so that gemm
+    /// (which computes the forward pass as `out^T = W cols^T`) finds each patch value's filters adjacent,
+    /// the layout its kernel reads, and does not repack the weights per call (conv2 15% faster, BENCHMARKS.md).
     fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
         let patch = self.shape.patch_len();
         // The offsets once, not once per filter: their integer divisions, per weight, showed in an acting
         // pass's profile.
         let offsets: Vec<usize> = (0..patch).map(|p| self.pytorch_offset(p)).collect();
+        let filters = self.shape.filters;
         let mut matrix = vec![0.0; w.len()];
-        for (row, filter) in matrix.chunks_exact_mut(patch).zip(w.chunks_exact(patch)) {
-            for (value, &offset) in row.iter_mut().zip(&offsets) {
-                *value = filter[offset];
+        for (f, filter) in w.chunks_exact(patch).enumerate() {
+            for (p, &offset) in offsets.iter().enumerate() {
+                matrix[p * filters + f] = filter[offset];
             }
         }
         matrix
@@ -217,8 +225,8 @@ impl ConvRelu {
         }
     }
 
-    /// The forward pass of whole images into their output rows, chunk by chunk.
-    fn forward_images(&self, images: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+    /// The forward pass of whole images into their output rows (which hold the bias), chunk by chunk.
+    fn forward_images(&self, images: &[f32], weights: &[f32], out: &mut [f32]) {
         let filters = self.shape.filters;
         let patch = self.shape.patch_len();
         let chunk = self.shape.chunk_images();
@@ -231,9 +239,6 @@ impl ConvRelu {
             let rows = chunk_out.len() / filters;
             let cols = &mut cols[..rows * patch];
             self.im2col(chunk_images, cols);
-            for row in chunk_out.chunks_exact_mut(filters) {
-                row.copy_from_slice(bias);
-            }
             // out (rows x filters) += scale * cols (rows x patch) W^T (patch x filters)
             super::matmul_scaled(
                 (rows, filters, patch),
@@ -243,7 +248,7 @@ impl ConvRelu {
                 cols,
                 (patch as isize, 1),
                 weights,
-                (1, patch as isize),
+                (filters as isize, 1),
             );
             chunk_out.iter_mut().for_each(|v| *v = v.max(0.0));
         }
@@ -301,7 +306,7 @@ impl ConvRelu {
                     chunk_dz,
                     (filters as isize, 1),
                     weights,
-                    (patch as isize, 1),
+                    (1, filters as isize),
                 );
                 let per_chunk = chunk * self.shape.input_len();
                 let start = index * per_chunk;
@@ -380,17 +385,42 @@ impl ConvRelu {
     ) -> Vec<f32> {
         let images = x.len() / self.shape.input_len();
         let weights = self.weight_matrix(weight);
-        let mut y = vec![0.0; images * self.shape.output_len()];
+        // Each output row starts as the bias the gemm adds onto: written once, not zeroed first.
+        let mut y = Vec::with_capacity(images * self.shape.output_len());
+        for _ in 0..images * self.shape.positions() {
+            y.extend_from_slice(bias);
+        }
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
         let (y_first, y_second) = y.split_at_mut(split * self.shape.output_len());
         let weights = &weights;
         both(
             parallel && images > 1,
-            || self.forward_images(x_first, weights, bias, y_first),
-            || self.forward_images(x_second, weights, bias, y_second),
+            || self.forward_images(x_first, weights, y_first),
+            || self.forward_images(x_second, weights, y_second),
         );
-        y
+        match self.output_layout {
+            ImageLayout::ChannelsLast => y,
+            ImageLayout::ChannelsFirst => {
+                self.transposed(&y, self.shape.positions(), self.shape.filters)
+            }
+        }
+    }
+
+    /// Each image of `values` (rows x columns, row-major) as columns x rows: channels-last to
+    /// channels-first with (positions, filters), and back with (filters, positions).
+    fn transposed(&self, values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
+        let mut out = vec![0.0; values.len()];
+        for (image, out) in
+            values.chunks_exact(rows * columns).zip(out.chunks_exact_mut(rows * columns))
+        {
+            for (r, row) in image.chunks_exact(columns).enumerate() {
+                for (c, &value) in row.iter().enumerate() {
+                    out[c * rows + r] = value;
+                }
+            }
+        }
+        out
     }
 
     /// Input, weight and bias gradients (the input's only when `input_gradient`), on two threads when
@@ -404,7 +434,11 @@ impl ConvRelu {
         let images = x.len() / self.shape.input_len();
         let filters = self.shape.filters;
         let weights = self.weight_matrix(weight);
-        let dz: Vec<f32> = y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
+        let mut dz: Vec<f32> =
+            y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
+        if self.output_layout == ImageLayout::ChannelsFirst {
+            dz = self.transposed(&dz, filters, self.shape.positions());
+        }
         let mut dx = input_gradient.then(|| vec![0.0; x.len()]);
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
@@ -565,8 +599,38 @@ mod tests {
                 expected.flatten_all().unwrap().to_vec1::<f32>().unwrap().contains(&0.0),
                 "the ReLU clips some outputs"
             );
-            for layout in [ImageLayout::ChannelsFirst, ImageLayout::ChannelsLast] {
-                let op = ConvRelu { shape: s, input_layout: layout, input_scale: 0.5 };
+            // Every input layout, and channels-first output (the last layer's) with either.
+            let layouts = [
+                (ImageLayout::ChannelsFirst, ImageLayout::ChannelsLast),
+                (ImageLayout::ChannelsLast, ImageLayout::ChannelsLast),
+                (ImageLayout::ChannelsFirst, ImageLayout::ChannelsFirst),
+                (ImageLayout::ChannelsLast, ImageLayout::ChannelsFirst),
+            ];
+            let expected_first = expected
+                .reshape((images, (), s.filters))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((images, ()))
+                .unwrap();
+            let probe_first = probe
+                .reshape((images, (), s.filters))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((images, ()))
+                .unwrap();
+            for (layout, output_layout) in layouts {
+                let op =
+                    ConvRelu { shape: s, input_layout: layout, input_scale: 0.5, output_layout };
+                let (expected, probe) = match output_layout {
+                    ImageLayout::ChannelsLast => (&expected, &probe),
+                    ImageLayout::ChannelsFirst => (&expected_first, &probe_first),
+                };
                 let x = match layout {
                     ImageLayout::ChannelsFirst => x_nchw.as_tensor().reshape((images, ())).unwrap(),
                     ImageLayout::ChannelsLast => x_nchw
@@ -578,8 +642,8 @@ mod tests {
                         .unwrap(),
                 };
                 let y = x.apply_op3(weight.as_tensor(), bias.as_tensor(), op).unwrap();
-                assert!(close(&y, &expected, 1e-4), "{s:?} {layout:?} forward");
-                let grads = (&y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+                assert!(close(&y, expected, 1e-4), "{s:?} {layout:?} forward");
+                let grads = (&y * probe).unwrap().sum_all().unwrap().backward().unwrap();
                 let dx = grads.get(&x_nchw).unwrap();
                 assert!(
                     close(dx, expected_grads.get(&x_nchw).unwrap(), 1e-4),
@@ -618,6 +682,7 @@ mod tests {
             shape: s,
             input_layout: ImageLayout::ChannelsFirst,
             input_scale: 1.0 / 255.0,
+            output_layout: ImageLayout::ChannelsLast,
         };
         let frozen =
             x.apply_op3(&weight.as_tensor().detach(), &bias.as_tensor().detach(), op).unwrap();
@@ -636,8 +701,12 @@ mod tests {
     #[test]
     fn conv_relu_gives_the_same_bits_on_one_and_two_threads() {
         for (s, images) in cases() {
-            let op =
-                ConvRelu { shape: s, input_layout: ImageLayout::ChannelsLast, input_scale: 1.0 };
+            let op = ConvRelu {
+                shape: s,
+                input_layout: ImageLayout::ChannelsLast,
+                input_scale: 1.0,
+                output_layout: ImageLayout::ChannelsFirst,
+            };
             let x = values(images * s.input_len(), 0.1);
             let w: Vec<f32> =
                 values(s.filters * s.patch_len(), 0.03).iter().map(|v| v.sin()).collect();
