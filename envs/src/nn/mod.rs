@@ -106,8 +106,8 @@ pub fn on_two_threads<A: Send, B: Send>(
                     let _ = sender.send(in_two_way_split(there));
                 });
                 let mine = in_two_way_split(here);
-                let theirs =
-                    receiver.recv().expect("the second thread of a two-way split panicked");
+                let theirs = wait_briefly_then_block(&receiver)
+                    .expect("the second thread of a two-way split panicked");
                 (mine, theirs)
             })
         }
@@ -116,6 +116,30 @@ pub fn on_two_threads<A: Send, B: Send>(
             let mine = in_two_way_split(here);
             (mine, there.join().expect("the second thread of a two-way split panicked"))
         }),
+    }
+}
+
+/// The value on `receiver`, polled for up to 50 us before blocking on it. The other half of a split most
+/// often ends within microseconds of this one, and a thread put to sleep is woken by the kernel tens of
+/// microseconds later on this VM: polling made SAC's update 1.3x faster at 64 units and 1.07x at 256
+/// (BENCHMARKS.md, "Two-way splits without sleeping"). A thread of our own that also polled for its next
+/// job measured the same, so rayon's pool stays.
+fn wait_briefly_then_block<T>(
+    receiver: &std::sync::mpsc::Receiver<T>,
+) -> Result<T, std::sync::mpsc::RecvError> {
+    use std::sync::mpsc::{RecvError, TryRecvError};
+    let started = std::time::Instant::now();
+    loop {
+        for _ in 0..64 {
+            match receiver.try_recv() {
+                Ok(value) => return Ok(value),
+                Err(TryRecvError::Disconnected) => return Err(RecvError),
+                Err(TryRecvError::Empty) => std::hint::spin_loop(),
+            }
+        }
+        if started.elapsed() > std::time::Duration::from_micros(50) {
+            return receiver.recv();
+        }
     }
 }
 
