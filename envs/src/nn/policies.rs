@@ -118,7 +118,7 @@ impl SquashedGaussianPolicy {
     /// Evaluation: the deterministic action tanh(mean) for each row.
     pub fn act_deterministic(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
         let obs = batch(observations, obs_dim)?;
-        Ok(self.gaussian(&obs)?.0.tanh()?.flatten_all()?.to_vec1()?)
+        Ok(self.gaussian(&obs)?.0.apply_op1(super::Tanh)?.flatten_all()?.to_vec1()?)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -128,14 +128,16 @@ impl SquashedGaussianPolicy {
 
 /// The reparameterised tanh-squashed Gaussian sample of [`SquashedGaussianPolicy::sample`] for given
 /// `mean`, (clipped) `log_std` and standard normal `noise`, each (batch, action_dim): u = mean + std * noise,
-/// action = tanh(u), log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2 + 1e-6)].
+/// action = tanh(u), log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2 + 1e-6)]. tanh is
+/// [`super::Tanh`], the vectorised one within 1e-6 of libm's (PPO's hidden layers use it too): candle's
+/// calls libm's scalar `tanhf` per value, 14% of SAC's whole update at 64 units (BENCHMARKS.md).
 pub fn squashed_gaussian_sample(
     mean: &Tensor,
     log_std: &Tensor,
     noise: &Tensor,
 ) -> candle_core::Result<SquashedSample> {
     let u = (mean + log_std.exp()?.mul(noise)?)?;
-    let action = u.tanh()?;
+    let action = u.apply_op1(super::Tanh)?;
     // log N(u; mean, std) = -noise^2 / 2 - log std - log(2 pi) / 2
     let gaussian_log_prob = ((noise.sqr()? * -0.5)? - log_std)?.affine(1.0, -HALF_LOG_TWO_PI)?;
     // log(1 - a^2 + 1e-6), the tanh's change of variables (1e-6 keeps it finite at |a| = 1)
