@@ -15,8 +15,9 @@
 //! folds the frames' /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
 //! (checkpoints, orthogonal init); each call reorders them (tens of thousands of values) into the patch
 //! rows' order, transposed. The last layer can hand its output on channels-first, the order in which the
-//! linear layer after it expects PyTorch's flattened images. A batch's images split into two halves, each on its own thread when the update has two; the split
-//! and the chunks do not depend on the thread count, so one thread gives the same bits as two.
+//! linear layer after it expects PyTorch's flattened images. A batch's images split into two halves, each
+//! on its own thread when the update has two; the split and the chunks do not depend on the thread count,
+//! so one thread gives the same bits as two.
 
 use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
@@ -112,9 +113,10 @@ impl ConvRelu {
         }
     }
 
-    /// The weights as a (patch, filters) matrix, its rows in the patch rows' order. Transposed, so that gemm
-    /// (which computes the forward pass as `out^T = W cols^T`) finds each patch value's filters adjacent,
-    /// the layout its kernel reads, and does not repack the weights per call (conv2 15% faster, BENCHMARKS.md).
+    /// The weights as a (patch, filters) matrix, its rows in the patch rows' order. Transposed, so that
+    /// gemm (which computes the forward pass as `out^T = W cols^T`) finds each patch value's filters
+    /// adjacent, the layout its kernel reads, and does not repack the weights per call (BENCHMARKS.md,
+    /// "Atari PPO training speed", run 4).
     fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
         let patch = self.shape.patch_len();
         // The offsets once, not once per filter: their integer divisions, per weight, showed in an acting
@@ -357,6 +359,22 @@ fn copy_span(to: &mut [f32], from: &[f32]) {
     }
 }
 
+/// Each image of `values` (rows x columns, row-major) as columns x rows: channels-last to channels-first
+/// with (positions, filters), and back with (filters, positions).
+fn transposed(values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
+    let mut out = vec![0.0; values.len()];
+    for (image, out) in
+        values.chunks_exact(rows * columns).zip(out.chunks_exact_mut(rows * columns))
+    {
+        for (r, row) in image.chunks_exact(columns).enumerate() {
+            for (c, &value) in row.iter().enumerate() {
+                out[c * rows + r] = value;
+            }
+        }
+    }
+    out
+}
+
 /// Where a batch of `images` images splits into the two halves that may run on two threads.
 fn halves(images: usize) -> usize {
     images.div_ceil(2)
@@ -402,25 +420,9 @@ impl ConvRelu {
         match self.output_layout {
             ImageLayout::ChannelsLast => y,
             ImageLayout::ChannelsFirst => {
-                self.transposed(&y, self.shape.positions(), self.shape.filters)
+                transposed(&y, self.shape.positions(), self.shape.filters)
             }
         }
-    }
-
-    /// Each image of `values` (rows x columns, row-major) as columns x rows: channels-last to
-    /// channels-first with (positions, filters), and back with (filters, positions).
-    fn transposed(&self, values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
-        let mut out = vec![0.0; values.len()];
-        for (image, out) in
-            values.chunks_exact(rows * columns).zip(out.chunks_exact_mut(rows * columns))
-        {
-            for (r, row) in image.chunks_exact(columns).enumerate() {
-                for (c, &value) in row.iter().enumerate() {
-                    out[c * rows + r] = value;
-                }
-            }
-        }
-        out
     }
 
     /// Input, weight and bias gradients (the input's only when `input_gradient`), on two threads when
@@ -437,7 +439,7 @@ impl ConvRelu {
         let mut dz: Vec<f32> =
             y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
         if self.output_layout == ImageLayout::ChannelsFirst {
-            dz = self.transposed(&dz, filters, self.shape.positions());
+            dz = transposed(&dz, filters, self.shape.positions());
         }
         let mut dx = input_gradient.then(|| vec![0.0; x.len()]);
         let split = halves(images);
