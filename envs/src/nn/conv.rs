@@ -608,24 +608,12 @@ mod tests {
                 (ImageLayout::ChannelsFirst, ImageLayout::ChannelsFirst),
                 (ImageLayout::ChannelsLast, ImageLayout::ChannelsFirst),
             ];
-            let expected_first = expected
-                .reshape((images, (), s.filters))
-                .unwrap()
-                .transpose(1, 2)
-                .unwrap()
-                .contiguous()
-                .unwrap()
-                .reshape((images, ()))
-                .unwrap();
-            let probe_first = probe
-                .reshape((images, (), s.filters))
-                .unwrap()
-                .transpose(1, 2)
-                .unwrap()
-                .contiguous()
-                .unwrap()
-                .reshape((images, ()))
-                .unwrap();
+            // Channels-last rows as channels-first ones.
+            let channels_first = |t: &Tensor| {
+                let t = t.reshape((images, (), s.filters)).unwrap().transpose(1, 2).unwrap();
+                t.contiguous().unwrap().reshape((images, ())).unwrap()
+            };
+            let (expected_first, probe_first) = (channels_first(&expected), channels_first(&probe));
             for (layout, output_layout) in layouts {
                 let op =
                     ConvRelu { shape: s, input_layout: layout, input_scale: 0.5, output_layout };
