@@ -7,7 +7,11 @@ training episodes that ended since the previous row (empty when none did), and
 TQC (ALGO tqc) uses RL-X's defaults: 2 critics x 25 quantiles, 2 dropped per net. TD3 (ALGO td3) uses RL-X's
 defaults: Gaussian exploration noise 0.1 in SB3's [-1, 1] action units, target smoothing 0.2 clipped at 0.5,
 policy delay 2 (SB3's actor loss is on the first critic only; RL-X and rlx-rs take the minimum of both).
-Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc|td3]
+CrossQ (ALGO crossq, sb3-contrib) uses RL-X's defaults but the width: HIDDEN units in the policy and the
+critics alike, learning rate 1e-3, Adam beta1 0.5 (sb3-contrib's default for CrossQ), policy delay 3, Batch
+Renormalization with momentum 0.99 of the running value (PyTorch's 0.01 of the new batch) and a 100k-step
+warm-up, no target networks.
+Usage: .venv-bench/bin/python scripts/compare_sb3_sac.py ENV SEED TOTAL_STEPS HIDDEN LOG_EVERY OUT_CSV [sac|tqc|td3|crossq]
 """
 
 import csv
@@ -63,6 +67,15 @@ def main():
 
         model = TQC("MlpPolicy", gym.make(env_id), top_quantiles_to_drop_per_net=2,
                     policy_kwargs=dict(net_arch=[hidden, hidden], n_quantiles=25, n_critics=2), **kwargs)
+    elif algo == "crossq":
+        from sb3_contrib import CrossQ
+
+        for key in ("tau",):
+            kwargs.pop(key)
+        kwargs["learning_rate"] = 1e-3
+        model = CrossQ("MlpPolicy", gym.make(env_id), policy_delay=3,
+                       policy_kwargs=dict(net_arch={"pi": [hidden, hidden], "qf": [hidden, hidden]},
+                                          batch_norm_momentum=0.01, renorm_warmup_steps=100_000), **kwargs)
     else:
         model = SAC("MlpPolicy", gym.make(env_id), policy_kwargs=dict(net_arch=[hidden, hidden]), **kwargs)
     with open(out, "w", newline="") as file:
