@@ -70,8 +70,7 @@ def main():
     elif algo == "crossq":
         from sb3_contrib import CrossQ
 
-        for key in ("tau",):
-            kwargs.pop(key)
+        kwargs.pop("tau")  # no target networks
         kwargs["learning_rate"] = 1e-3
         model = CrossQ("MlpPolicy", gym.make(env_id), policy_delay=3,
                        policy_kwargs=dict(net_arch={"pi": [hidden, hidden], "qf": [hidden, hidden]},
