@@ -46,7 +46,10 @@ def main():
     for arg in sys.argv[4:]:
         if arg.startswith("--impls="):
             impls = [tuple(item.split(":", 1)) for item in arg[len("--impls="):].split(",")]
-    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:gray"]
+    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:gray",
+               "tab:pink", "tab:olive", "tab:cyan"]
+    if len(impls) > len(colours):
+        sys.exit(f"plot_comparison.py: at most {len(colours)} implementations in one plot, got {len(impls)}")
     figure, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
     print(f"| env | implementation | seeds | final return, mean | final return, seed range | within {impls[0][1]}'s "
           "range | whole-run mean |")
