@@ -4,7 +4,11 @@
 //! with Gymnasium's reset (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of
 //! states.
 //!
-//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000 [COPIES]`
+//! Controls are uniform over the actuator ranges, or with `gaussian` drawn as an untrained Gaussian policy
+//! acts (N(0, 1) clipped to [-1, 1], then mapped onto the ranges, as `ppo` does at its initial std 1): a third
+//! of them at a bound, which drives the bodies harder than uniform controls do.
+//!
+//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000 [COPIES] [uniform|gaussian]`
 
 use anyhow::{Context, Result};
 use envs::mujoco::Simulation;
@@ -18,6 +22,13 @@ fn main() -> Result<()> {
     let steps: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(100_000);
     // Several simulations stepped in turn, as a vector env's copies are (their data competes for cache).
     let copies: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let gaussian: Option<f64> = match args.get(4).map(String::as_str) {
+        None | Some("uniform") => None,
+        Some(g) if g.starts_with("gaussian") => {
+            Some(g.strip_prefix("gaussian:").map_or(Ok(1.0), str::parse)?)
+        }
+        Some(other) => anyhow::bail!("controls are `uniform` or `gaussian[:STD]`, got `{other}`"),
+    };
     let mut sims = (0..copies.max(1))
         .map(|i| {
             let mut sim = Simulation::load(xml, frame_skip).context("loading the model")?;
@@ -30,7 +41,13 @@ fn main() -> Result<()> {
     let controls: Vec<f64> = (0..1024 * ranges.len())
         .map(|i| {
             let [low, high] = ranges[i % ranges.len()];
-            rng.random_range(low..high)
+            if let Some(std) = gaussian {
+                let unit =
+                    (std * rng.sample::<f64, _>(rand_distr::StandardNormal)).clamp(-1.0, 1.0);
+                low + (unit + 1.0) * 0.5 * (high - low)
+            } else {
+                rng.random_range(low..high)
+            }
         })
         .collect();
     let reset = |sim: &mut Simulation| {
@@ -63,7 +80,7 @@ fn main() -> Result<()> {
     let seconds = start.elapsed().as_secs_f64();
     println!(
         "{}",
-        serde_json::json!({"model": xml, "frame_skip": frame_skip, "copies": sims.len(), "env_steps": steps,
+        serde_json::json!({"model": xml, "controls_std": gaussian, "frame_skip": frame_skip, "copies": sims.len(), "env_steps": steps,
                            "episodes": episodes, "seconds": seconds, "steps_per_second": steps as f64 / seconds})
     );
     Ok(())
