@@ -66,24 +66,39 @@ pub fn reserve(what: &str, bytes: u64, fix: &str) -> Result<()> {
     Ok(())
 }
 
-/// mimalloc's `mi_option_purge_delay` (its position in `mi_option_t`, mimalloc.h v3, which
-/// libmimalloc-sys's bindings do not name): how long freed memory is kept before it is returned to the OS.
+/// mimalloc's `mi_option_purge_delay` and `mi_option_purge_decommits` (their positions in `mi_option_t`,
+/// mimalloc.h v3, which libmimalloc-sys's bindings do not name): how long freed memory is kept before it is
+/// purged, and whether a purge decommits it (`MADV_DONTNEED`: the next touch faults in a zeroed page) or
+/// resets it (`MADV_FREE`: the kernel takes the pages back only when it needs memory, and until then touching
+/// them again costs nothing).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+const MI_OPTION_PURGE_DECOMMITS: libmimalloc_sys::mi_option_t = 5;
 
-/// How long the algorithm binaries' allocator (mimalloc) keeps freed memory before returning it to the OS:
-/// longer than an update's alloc-and-free cycle (an Atari PPO iteration's rollout and update take seconds),
-/// short enough that a one-off spike (a checkpoint's replay buffer being restored) goes back within minutes
-/// (mimalloc waits 10 times as long for memory of its arenas, where large blocks live).
+/// How long the algorithm binaries' allocator (mimalloc) keeps freed memory before purging it: longer than
+/// an update's alloc-and-free cycle (an Atari PPO iteration's rollout and update take seconds).
 const KEEP_FREED_MILLISECONDS: std::ffi::c_long = 10_000;
 
-/// Keeps freed memory for [`KEEP_FREED_MILLISECONDS`] instead of mimalloc's 10 ms. Every update frees and
-/// reallocates the same tens of megabytes of activations and gradients; returned to the OS after 10 ms, each
-/// reuse faulted them back in a page at a time, zeroed, which made an Atari PPO minibatch step markedly
-/// slower (BENCHMARKS.md, "Atari PPO training speed"). A no-op for a binary whose global allocator is not
-/// mimalloc.
+/// Keeps freed memory for the next update: purged after [`KEEP_FREED_MILLISECONDS`] instead of mimalloc's
+/// 1 s, and then reset rather than decommitted. Every update frees and reallocates the same tens of
+/// megabytes of activations and gradients; decommitted between updates, each reuse faulted them back in,
+/// zeroed, which made an Atari PPO minibatch step markedly slower (BENCHMARKS.md, "Atari PPO training
+/// speed"). The delay alone was not enough in a long run: mimalloc does not hand a freed block back to the
+/// next allocation of its size but other free memory of its arena, so blocks still reach their purge while
+/// the process keeps allocating as many; decommitted, those faulted back in at some hundred pages a second
+/// (5% of a profile in `clear_page`). Reset, they stay mapped until the kernel is short of memory, which
+/// also takes back a one-off spike (a checkpoint's replay buffer being restored). A no-op for a binary
+/// whose global allocator is not mimalloc.
 pub fn keep_freed_memory() {
-    // SAFETY: mi_option_set only writes the option's value; any value is valid for this option.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, KEEP_FREED_MILLISECONDS) };
+    keep_freed_memory_for(KEEP_FREED_MILLISECONDS);
+}
+
+/// [`keep_freed_memory`] with another delay (its test uses a short one).
+pub fn keep_freed_memory_for(milliseconds: std::ffi::c_long) {
+    // SAFETY: mi_option_set only writes an option's value; any value is valid for these two options.
+    unsafe {
+        libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, milliseconds);
+        libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DECOMMITS, 0);
+    }
 }
 
 #[cfg(test)]
