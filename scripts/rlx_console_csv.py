@@ -33,7 +33,7 @@ def main():
     source, out = sys.argv[1], sys.argv[2]
     columns = sys.argv[3:] or ["rollout/episode_return"]
     with open(source, encoding="utf-8", errors="replace") as file:
-        by_step = {int(box["steps/nr_env_steps"]): box for box in boxes(file) if "steps/nr_env_steps" in box}
+        by_step = {int(float(box["steps/nr_env_steps"])): box for box in boxes(file) if "steps/nr_env_steps" in box}
     rows = [by_step[step] for step in sorted(by_step)]
     if not rows:
         sys.exit(f"rlx_console_csv: no logging box with steps/nr_env_steps in {source}")

@@ -4,11 +4,12 @@
 //! with Gymnasium's reset (`mj_resetData`, U(±0.01) noise, `mj_forward`), so both visit the same kind of
 //! states.
 //!
-//! Controls are uniform over the actuator ranges, or with `gaussian` drawn as an untrained Gaussian policy
-//! acts (N(0, 1) clipped to [-1, 1], then mapped onto the ranges, as `ppo` does at its initial std 1): a third
-//! of them at a bound, which drives the bodies harder than uniform controls do.
+//! Controls are uniform over the actuator ranges, or with `gaussian:STD` drawn as an untrained Gaussian
+//! policy acts (N(0, STD) clipped to [-1, 1], then mapped onto the ranges, as `ppo` does; `gaussian` alone
+//! is STD 1, `ppo`'s initial std, a third of them at a bound). States differ with the controls, and so does
+//! the cost of a step (BENCHMARKS.md, "PPO training speed").
 //!
-//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000 [COPIES] [uniform|gaussian]`
+//! `cargo run --release -p envs --example mujoco_raw -- humanoid.xml 5 100000 [COPIES] [uniform|gaussian[:STD]]`
 
 use anyhow::{Context, Result};
 use envs::mujoco::Simulation;
