@@ -5,6 +5,17 @@ use envs::{Env, VecEnv};
 
 /// Runs `steps` vector steps with a fixed action pattern and records everything the vector env reports.
 fn rollout(name: &str, nr_envs: usize, threads: usize, steps: usize) -> Vec<String> {
+    rollout_with_pauses(name, nr_envs, threads, steps, None)
+}
+
+/// [`rollout`], sleeping `pause` (if given) before every 50th step, long enough for idle workers to sleep.
+fn rollout_with_pauses(
+    name: &str,
+    nr_envs: usize,
+    threads: usize,
+    steps: usize,
+    pause: Option<std::time::Duration>,
+) -> Vec<String> {
     let mut vec_env = VecEnv::new(name, nr_envs, 7, threads).unwrap();
     let action_dim = vec_env.spec().action_space.flat_dim();
     let discrete = vec_env.spec().action_space.kind() == envs::SpaceKind::Discrete;
@@ -20,6 +31,9 @@ fn rollout(name: &str, nr_envs: usize, threads: usize, steps: usize) -> Vec<Stri
                     }
                 })
                 .collect();
+        if let Some(pause) = pause.filter(|_| t % 50 == 0) {
+            std::thread::sleep(pause);
+        }
         let step = vec_env.step(&actions).unwrap();
         log.push(format!(
             "{:?} {:?} {:?} {:?} {:?} {:?}",
@@ -40,6 +54,64 @@ fn worker_threads_do_not_change_results() {
         let sequential = rollout(name, 5, 1, 600);
         assert_eq!(sequential, rollout(name, 5, 2, 600), "{name} with 2 threads");
         assert_eq!(sequential, rollout(name, 5, 4, 600), "{name} with 4 threads");
+    }
+}
+
+#[test]
+fn workers_asleep_between_steps_wake_for_the_next_one() {
+    // Workers poll for ~1 ms after a step, then sleep until the next one wakes them.
+    let pause = Some(std::time::Duration::from_millis(5));
+    let sequential = rollout("pendulum", 6, 1, 300);
+    assert_eq!(sequential, rollout_with_pauses("pendulum", 6, 2, 300, pause));
+    assert_eq!(sequential, rollout_with_pauses("pendulum", 6, 3, 300, pause));
+}
+
+/// Cartpole that panics on its `panic_at`-th step: an env's bug inside a worker thread.
+struct PanicsAt {
+    inner: Box<dyn Env>,
+    steps: usize,
+    panic_at: usize,
+}
+
+impl Env for PanicsAt {
+    fn spec(&self) -> &envs::EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> anyhow::Result<()> {
+        self.inner.reset(seed, observation)
+    }
+    fn step(
+        &mut self,
+        action: &[f32],
+        observation: &mut [f32],
+        info: &mut [f64],
+    ) -> anyhow::Result<envs::Step> {
+        self.steps += 1;
+        assert!(self.steps != self.panic_at, "a bug in the env");
+        self.inner.step(action, observation, info)
+    }
+}
+
+#[test]
+fn a_copy_that_panics_on_a_worker_is_an_error_not_a_hang() {
+    for threads in [1, 2, 4] {
+        let copies = (0..8)
+            .map(|i| {
+                let panic_at = if i == 5 { 3 } else { usize::MAX };
+                let inner = envs::make("cartpole").unwrap();
+                Box::new(PanicsAt { inner, steps: 0, panic_at }) as Box<dyn Env>
+            })
+            .collect();
+        let mut vec_env = VecEnv::from_envs(copies, 0, threads).unwrap();
+        vec_env.reset().unwrap();
+        for _ in 0..2 {
+            vec_env.step(&[0.0; 8]).unwrap();
+        }
+        let error = format!("{:#}", vec_env.step(&[0.0; 8]).unwrap_err());
+        assert!(
+            error.contains("env copy 5") && error.contains("a bug in the env"),
+            "{threads} threads: {error}"
+        );
     }
 }
 
@@ -119,6 +191,10 @@ fn bad_actions_are_errors_that_name_the_problem() {
     assert!(short.contains("expected 2 actions"), "{short}");
     let invalid = format!("{:#}", vec_env.step(&[1.0, 2.0]).unwrap_err());
     assert!(invalid.contains("env copy 1") && invalid.contains("Discrete(2)"), "{invalid}");
+    let mut on_workers = VecEnv::new("cartpole", 4, 0, 2).unwrap();
+    on_workers.reset().unwrap();
+    let invalid = format!("{:#}", on_workers.step(&[1.0, 0.0, 1.0, 3.0]).unwrap_err());
+    assert!(invalid.contains("env copy 3") && invalid.contains("Discrete(2)"), "{invalid}");
     let mut pendulum = VecEnv::new("pendulum", 1, 0, 1).unwrap();
     pendulum.reset().unwrap();
     let nan = format!("{:#}", pendulum.step(&[f32::NAN]).unwrap_err());

@@ -10,7 +10,9 @@ use crate::registry;
 use crate::socket::{make_socket_envs, SocketOptions, SOCKET_ENV_ID};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::sync::Mutex;
+
+mod workers;
+use workers::{Steppable, Workers};
 
 /// The environment flags every algorithm crate takes (`#[command(flatten)]` it into the crate's config).
 #[derive(clap::Args, Clone, Debug, Serialize, Deserialize)]
@@ -22,9 +24,9 @@ pub struct EnvArgs {
     /// Number of environment copies stepped in parallel.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub nr_envs: u64,
-    /// Worker threads that step the copies (1: on the calling thread). Handing work to threads costs ~10 µs
-    /// per vector step, so it pays off for MuJoCo, DeepMind Control, Atari and socket envs, not for classic
-    /// control. Unset: one per core (up to `--nr-envs`) for those, 1 for classic control. Results do not
+    /// Threads that step the copies (1: the calling thread alone). Handing copies to threads costs
+    /// microseconds per vector step, and a worker polls for the next step for up to 1 ms before it sleeps,
+    /// so it pays off for MuJoCo, DeepMind Control, Atari and socket envs, not for classic control. Unset: one per core (up to `--nr-envs`) for those, 1 for classic control. Results do not
     /// depend on it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     #[serde(default)]
@@ -207,9 +209,10 @@ pub struct VecStep {
     pub episodes: Vec<EpisodeEnd>,
 }
 
-/// One copy and its part of the last step.
+/// One copy, the action it steps with next and its part of the last step.
 struct Copy {
     env: Box<dyn Env>,
+    action: Vec<f32>,
     observation: Vec<f32>,
     next_observation: Vec<f32>,
     info: Vec<f64>,
@@ -222,9 +225,9 @@ struct Copy {
     ended: Option<(f64, usize)>,
 }
 
-impl Copy {
-    fn step(&mut self, action: &[f32]) -> Result<()> {
-        let step = self.env.step(action, &mut self.next_observation, &mut self.info)?;
+impl Steppable for Copy {
+    fn step(&mut self) -> Result<()> {
+        let step = self.env.step(&self.action, &mut self.next_observation, &mut self.info)?;
         self.reward = step.reward;
         self.terminated = step.terminated;
         self.truncated = step.truncated;
@@ -251,10 +254,9 @@ impl Copy {
 
 pub struct VecEnv {
     spec: EnvSpec,
-    copies: Vec<Copy>,
+    /// The copies, and the worker threads that step them beside the calling thread.
+    copies: Workers<Copy>,
     seed: u64,
-    /// Present when stepping on worker threads.
-    pool: Option<rayon::ThreadPool>,
     last: VecStep,
 }
 
@@ -281,12 +283,15 @@ impl VecEnv {
                 other.spec().id
             );
         }
-        let obs_dim = spec.observation_space.flat_dim();
+        let (obs_dim, action_dim) =
+            (spec.observation_space.flat_dim(), spec.action_space.flat_dim());
         let info_dim = spec.info_names.len();
+        let n = envs.len();
         let copies = envs
             .into_iter()
             .map(|env| Copy {
                 env,
+                action: vec![0.0; action_dim],
                 observation: vec![0.0; obs_dim],
                 next_observation: vec![0.0; obs_dim],
                 info: vec![0.0; info_dim],
@@ -299,20 +304,9 @@ impl VecEnv {
                 ended: None,
             })
             .collect::<Vec<_>>();
-        let pool = if env_threads > 1 && copies.len() > 1 {
-            // The calling thread steps copies too (see `step`): one worker fewer than the threads asked.
-            let threads = env_threads.min(copies.len()) - 1;
-            Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .thread_name(|i| format!("env-worker-{i}"))
-                    .build()
-                    .context("starting env worker threads")?,
-            )
-        } else {
-            None
-        };
-        let n = copies.len();
+        // The calling thread steps copies too: one worker fewer than the threads asked.
+        let copies =
+            Workers::new(copies, env_threads.min(n)).context("starting env worker threads")?;
         let last = VecStep {
             observations: vec![0.0; n * obs_dim],
             next_observations: vec![0.0; n * obs_dim],
@@ -323,7 +317,7 @@ impl VecEnv {
             infos: vec![0.0; n * info_dim],
             episodes: Vec::with_capacity(n),
         };
-        Ok(VecEnv { spec, copies, seed, pool, last })
+        Ok(VecEnv { spec, copies, seed, last })
     }
 
     /// The spec of one copy.
@@ -342,7 +336,8 @@ impl VecEnv {
 
     /// Resets every copy, copy `i` with seed `seed + i`, and returns the first observations.
     pub fn reset(&mut self) -> Result<&[f32]> {
-        for (i, copy) in self.copies.iter_mut().enumerate() {
+        for i in 0..self.copies.len() {
+            let copy = &mut *self.copies.copy(i);
             copy.env
                 .reset(Some(self.seed + i as u64), &mut copy.observation)
                 .with_context(|| format!("resetting env copy {i}"))?;
@@ -373,48 +368,10 @@ impl VecEnv {
                 actions.len()
             );
         }
-        let step_copy = |(i, (copy, action)): (usize, (&mut Copy, &[f32]))| {
-            copy.step(action).with_context(|| format!("stepping env copy {i}"))
-        };
-        let copies = &mut self.copies;
-        match &self.pool {
-            None => copies
-                .iter_mut()
-                .zip(actions.chunks(action_dim))
-                .enumerate()
-                .try_for_each(step_copy)?,
-            Some(pool) => {
-                // The calling thread and the workers each take the next copy not yet stepped until none
-                // is left: a copy's step cost varies with its state (a fallen humanoid has more contacts),
-                // and the caller works instead of sleeping until the workers are done.
-                let unstepped =
-                    Mutex::new(copies.iter_mut().zip(actions.chunks(action_dim)).enumerate());
-                let step_the_rest = || -> Result<()> {
-                    loop {
-                        let next = unstepped.lock().expect("an env worker panicked").next();
-                        match next {
-                            Some(copy) => step_copy(copy)?,
-                            None => return Ok(()),
-                        }
-                    }
-                };
-                let failures = Mutex::new(Vec::new());
-                let mine = pool.in_place_scope(|scope| {
-                    for _ in 0..pool.current_num_threads() {
-                        scope.spawn(|_| {
-                            if let Err(error) = step_the_rest() {
-                                failures.lock().expect("an env worker panicked").push(error);
-                            }
-                        });
-                    }
-                    step_the_rest()
-                });
-                mine?;
-                if let Some(error) = failures.into_inner().expect("an env worker panicked").pop() {
-                    return Err(error);
-                }
-            }
+        for (i, action) in actions.chunks(action_dim).enumerate() {
+            self.copies.copy(i).action.copy_from_slice(action);
         }
+        self.copies.step_all()?;
         self.gather();
         Ok(&self.last)
     }
@@ -425,7 +382,8 @@ impl VecEnv {
         let info_dim = self.spec.info_names.len();
         let last = &mut self.last;
         last.episodes.clear();
-        for (i, copy) in self.copies.iter().enumerate() {
+        for i in 0..self.copies.len() {
+            let copy = &*self.copies.copy(i);
             last.observations[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(&copy.observation);
             last.next_observations[i * obs_dim..(i + 1) * obs_dim]
                 .copy_from_slice(&copy.next_observation);
