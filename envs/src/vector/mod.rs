@@ -26,8 +26,9 @@ pub struct EnvArgs {
     pub nr_envs: u64,
     /// Threads that step the copies (1: the calling thread alone). Handing copies to threads costs
     /// microseconds per vector step, and a worker polls for the next step for up to 1 ms before it sleeps,
-    /// so it pays off for MuJoCo, DeepMind Control, Atari and socket envs, not for classic control. Unset: one per core (up to `--nr-envs`) for those, 1 for classic control. Results do not
-    /// depend on it.
+    /// so it pays off for MuJoCo, DeepMind Control, Atari and socket envs, not for classic control.
+    /// Unset: one per core (up to `--nr-envs`) for those, 1 for classic control. Results do not depend on
+    /// it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     #[serde(default)]
     pub env_threads: Option<u64>,
@@ -118,7 +119,7 @@ impl EnvArgs {
     }
 
     /// `--env-threads`, or where it is unset what is fast for this env: every core (at most one per copy)
-    /// where a step costs far more than the ~10 µs of handing it to a thread, the calling thread for classic
+    /// where a step costs far more than the microseconds of handing it to a thread, the calling thread for classic
     /// control (and for one copy).
     pub fn env_threads(&self) -> usize {
         if let Some(threads) = self.env_threads {
