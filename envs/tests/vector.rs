@@ -200,3 +200,58 @@ fn bad_actions_are_errors_that_name_the_problem() {
     let nan = format!("{:#}", pendulum.step(&[f32::NAN]).unwrap_err());
     assert!(nan.contains("NaN"), "{nan}");
 }
+
+/// Cartpole whose every step takes `delay` (a socket env's slow client, say).
+struct Slow {
+    inner: Box<dyn Env>,
+    delay: std::time::Duration,
+}
+
+impl Env for Slow {
+    fn spec(&self) -> &envs::EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> anyhow::Result<()> {
+        self.inner.reset(seed, observation)
+    }
+    fn step(
+        &mut self,
+        action: &[f32],
+        observation: &mut [f32],
+        info: &mut [f64],
+    ) -> anyhow::Result<envs::Step> {
+        std::thread::sleep(self.delay);
+        self.inner.step(action, observation, info)
+    }
+}
+
+/// The calling thread's CPU time so far, from Linux's scheduler statistics.
+fn cpu_time() -> std::time::Duration {
+    let stat = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap();
+    std::time::Duration::from_nanos(stat.split_whitespace().next().unwrap().parse().unwrap())
+}
+
+#[test]
+fn waiting_for_a_slow_copy_leaves_the_cores_free() {
+    // Copy 0 sleeps 20 ms per step and copy 1 300 ms: the caller (this thread) takes copy 0, the worker
+    // copy 1 meanwhile, and the caller must then wait for it asleep, not poll a core for 280 ms.
+    let copies = (0..2)
+        .map(|i| {
+            let delay = std::time::Duration::from_millis(if i == 1 { 300 } else { 20 });
+            Box::new(Slow { inner: envs::make("cartpole").unwrap(), delay }) as Box<dyn Env>
+        })
+        .collect();
+    let mut vec_env = VecEnv::from_envs(copies, 0, 2).unwrap();
+    let expected = {
+        let mut single = VecEnv::new("cartpole", 2, 0, 1).unwrap();
+        single.reset().unwrap();
+        single.step(&[1.0, 0.0]).unwrap().observations.clone()
+    };
+    vec_env.reset().unwrap();
+    let (cpu_before, started) = (cpu_time(), std::time::Instant::now());
+    let observations = vec_env.step(&[1.0, 0.0]).unwrap().observations.clone();
+    let (cpu, wall) = (cpu_time() - cpu_before, started.elapsed());
+    assert_eq!(observations, expected);
+    assert!(wall >= std::time::Duration::from_millis(300), "{wall:?}");
+    assert!(cpu < std::time::Duration::from_millis(30), "{cpu:?} of CPU in a {wall:?} step");
+}

@@ -6,7 +6,8 @@
 //! on the calling thread) a worker polls for the next one for a while before it sleeps: a thread put to sleep
 //! is woken by the kernel 80-360 us later on this project's 2-vCPU VM, as long as a whole vector step of
 //! HalfCheetah and a tenth of Humanoid's (BENCHMARKS.md, "The vector env's hand-off"). A worker that has
-//! waited longer than that (PPO's update, an evaluation) sleeps, so it costs no CPU while nothing steps.
+//! waited longer than that (PPO's update, an evaluation) sleeps, so it costs no CPU while nothing steps, and
+//! so does a caller waiting longer for the workers' last copies (a socket env's slow client).
 
 use anyhow::{anyhow, Result};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -38,6 +39,9 @@ struct Shared<C> {
     sleepers: AtomicUsize,
     sleep: Mutex<()>,
     wake: Condvar,
+    /// The caller, asleep on `finished` until the last copy is stepped (a socket client can take seconds).
+    caller_asleep: AtomicBool,
+    finished: Condvar,
     stop: AtomicBool,
 }
 
@@ -59,6 +63,8 @@ impl<C: Steppable> Workers<C> {
             sleepers: AtomicUsize::new(0),
             sleep: Mutex::new(()),
             wake: Condvar::new(),
+            caller_asleep: AtomicBool::new(false),
+            finished: Condvar::new(),
             stop: AtomicBool::new(false),
         });
         let mut workers = Workers { shared, generation: 0, handles: Vec::new() };
@@ -93,10 +99,21 @@ impl<C: Steppable> Workers<C> {
             shared.wake.notify_all();
         }
         shared.step_copies(self.generation);
-        // The workers' last copies: a few microseconds to one copy's step.
+        // The workers' last copies: most often a few microseconds to one copy's step, polled for; a copy
+        // that takes longer (a socket env's client) is waited for asleep, so the core is left to others.
         let started = Instant::now();
         while shared.unstepped.load(Acquire) > 0 {
-            pause(started);
+            if started.elapsed() < POLL_BEFORE_SLEEP {
+                pause(started);
+                continue;
+            }
+            let mut sleeping = shared.sleep.lock().unwrap_or_else(PoisonError::into_inner);
+            shared.caller_asleep.store(true, SeqCst);
+            // Checked again under the lock: the worker that steps the last copy wakes the caller under it.
+            while shared.unstepped.load(SeqCst) > 0 {
+                sleeping = shared.finished.wait(sleeping).unwrap_or_else(PoisonError::into_inner);
+            }
+            shared.caller_asleep.store(false, SeqCst);
         }
         let mut failures = shared.failures.lock().unwrap_or_else(PoisonError::into_inner);
         let first_failure = failures.drain(..).next();
@@ -145,7 +162,10 @@ impl<C: Steppable> Shared<C> {
                 let error = error.context(format!("stepping env copy {next}"));
                 self.failures.lock().unwrap_or_else(PoisonError::into_inner).push(error);
             }
-            self.unstepped.fetch_sub(1, Release);
+            if self.unstepped.fetch_sub(1, SeqCst) == 1 && self.caller_asleep.load(SeqCst) {
+                let _sleeping = self.sleep.lock().unwrap_or_else(PoisonError::into_inner);
+                self.finished.notify_all();
+            }
         }
     }
 
