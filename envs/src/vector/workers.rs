@@ -18,7 +18,8 @@ use std::time::{Duration, Instant};
 
 /// How long a worker spins on the next vector step before yielding the core in between polls.
 const SPIN: Duration = Duration::from_micros(50);
-/// How long a worker polls for the next vector step before it sleeps until woken.
+/// How long a worker polls for the next vector step (and the caller for the workers' last copies) before
+/// it sleeps until woken.
 const POLL_BEFORE_SLEEP: Duration = Duration::from_millis(1);
 
 /// Something stepped by one thread at a time: an env copy with its action already in place.
