@@ -233,11 +233,12 @@ fn cpu_time() -> std::time::Duration {
 
 #[test]
 fn waiting_for_a_slow_copy_leaves_the_cores_free() {
-    // Copy 0 sleeps 20 ms per step and copy 1 300 ms: the caller (this thread) takes copy 0, the worker
-    // copy 1 meanwhile, and the caller must then wait for it asleep, not poll a core for 280 ms.
+    // Copy 0 sleeps 20 ms per step and copy 1 500 ms: the caller (this thread) takes copy 0, the worker
+    // copy 1 meanwhile, and the caller must then wait for it asleep (after 20 ms of polling), not poll a
+    // core for 480 ms.
     let copies = (0..2)
         .map(|i| {
-            let delay = std::time::Duration::from_millis(if i == 1 { 300 } else { 20 });
+            let delay = std::time::Duration::from_millis(if i == 1 { 500 } else { 20 });
             Box::new(Slow { inner: envs::make("cartpole").unwrap(), delay }) as Box<dyn Env>
         })
         .collect();
@@ -252,6 +253,6 @@ fn waiting_for_a_slow_copy_leaves_the_cores_free() {
     let observations = vec_env.step(&[1.0, 0.0]).unwrap().observations.clone();
     let (cpu, wall) = (cpu_time() - cpu_before, started.elapsed());
     assert_eq!(observations, expected);
-    assert!(wall >= std::time::Duration::from_millis(300), "{wall:?}");
-    assert!(cpu < std::time::Duration::from_millis(30), "{cpu:?} of CPU in a {wall:?} step");
+    assert!(wall >= std::time::Duration::from_millis(500), "{wall:?}");
+    assert!(cpu < std::time::Duration::from_millis(100), "{cpu:?} of CPU in a {wall:?} step");
 }

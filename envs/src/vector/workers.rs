@@ -18,9 +18,12 @@ use std::time::{Duration, Instant};
 
 /// How long a worker spins on the next vector step before yielding the core in between polls.
 const SPIN: Duration = Duration::from_micros(50);
-/// How long a worker polls for the next vector step (and the caller for the workers' last copies) before
-/// it sleeps until woken.
+/// How long a worker polls for the next vector step before it sleeps until woken.
 const POLL_BEFORE_SLEEP: Duration = Duration::from_millis(1);
+/// How long the caller polls for the workers' last copies before it sleeps until woken: longer than any
+/// MuJoCo or Atari copy's step even on a contended host (sleeping at 1 ms made `ppo`'s Humanoid collection
+/// 1.0-2.3x slower in three contended rounds), far shorter than a socket client that keeps the step waiting.
+const CALLER_POLL_BEFORE_SLEEP: Duration = Duration::from_millis(20);
 
 /// Something stepped by one thread at a time: an env copy with its action already in place.
 pub trait Steppable: Send + 'static {
@@ -104,7 +107,7 @@ impl<C: Steppable> Workers<C> {
         // that takes longer (a socket env's client) is waited for asleep, so the core is left to others.
         let started = Instant::now();
         while shared.unstepped.load(Acquire) > 0 {
-            if started.elapsed() < POLL_BEFORE_SLEEP {
+            if started.elapsed() < CALLER_POLL_BEFORE_SLEEP {
                 pause(started);
                 continue;
             }
