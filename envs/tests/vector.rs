@@ -66,14 +66,24 @@ fn workers_asleep_between_steps_wake_for_the_next_one() {
     assert_eq!(sequential, rollout_with_pauses("pendulum", 6, 3, 300, pause));
 }
 
-/// Cartpole that panics on its `panic_at`-th step: an env's bug inside a worker thread.
-struct PanicsAt {
+/// Cartpole with a fault: every step takes `delay` (a socket env's slow client), and the `panic_at`-th one
+/// panics (an env's bug inside a worker thread).
+struct Faulty {
     inner: Box<dyn Env>,
     steps: usize,
     panic_at: usize,
+    delay: std::time::Duration,
 }
 
-impl Env for PanicsAt {
+impl Faulty {
+    fn boxed(panic_at: usize, delay_ms: u64) -> Box<dyn Env> {
+        let inner = envs::make("cartpole").unwrap();
+        let delay = std::time::Duration::from_millis(delay_ms);
+        Box::new(Faulty { inner, steps: 0, panic_at, delay })
+    }
+}
+
+impl Env for Faulty {
     fn spec(&self) -> &envs::EnvSpec {
         self.inner.spec()
     }
@@ -88,6 +98,7 @@ impl Env for PanicsAt {
     ) -> anyhow::Result<envs::Step> {
         self.steps += 1;
         assert!(self.steps != self.panic_at, "a bug in the env");
+        std::thread::sleep(self.delay);
         self.inner.step(action, observation, info)
     }
 }
@@ -95,13 +106,8 @@ impl Env for PanicsAt {
 #[test]
 fn a_copy_that_panics_on_a_worker_is_an_error_not_a_hang() {
     for threads in [1, 2, 4] {
-        let copies = (0..8)
-            .map(|i| {
-                let panic_at = if i == 5 { 3 } else { usize::MAX };
-                let inner = envs::make("cartpole").unwrap();
-                Box::new(PanicsAt { inner, steps: 0, panic_at }) as Box<dyn Env>
-            })
-            .collect();
+        let copies =
+            (0..8).map(|i| Faulty::boxed(if i == 5 { 3 } else { usize::MAX }, 0)).collect();
         let mut vec_env = VecEnv::from_envs(copies, 0, threads).unwrap();
         vec_env.reset().unwrap();
         for _ in 0..2 {
@@ -201,30 +207,6 @@ fn bad_actions_are_errors_that_name_the_problem() {
     assert!(nan.contains("NaN"), "{nan}");
 }
 
-/// Cartpole whose every step takes `delay` (a socket env's slow client, say).
-struct Slow {
-    inner: Box<dyn Env>,
-    delay: std::time::Duration,
-}
-
-impl Env for Slow {
-    fn spec(&self) -> &envs::EnvSpec {
-        self.inner.spec()
-    }
-    fn reset(&mut self, seed: Option<u64>, observation: &mut [f32]) -> anyhow::Result<()> {
-        self.inner.reset(seed, observation)
-    }
-    fn step(
-        &mut self,
-        action: &[f32],
-        observation: &mut [f32],
-        info: &mut [f64],
-    ) -> anyhow::Result<envs::Step> {
-        std::thread::sleep(self.delay);
-        self.inner.step(action, observation, info)
-    }
-}
-
 /// The calling thread's CPU time so far, from Linux's scheduler statistics.
 fn cpu_time() -> std::time::Duration {
     let stat = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap();
@@ -236,12 +218,7 @@ fn waiting_for_a_slow_copy_leaves_the_cores_free() {
     // Copy 0 sleeps 20 ms per step and copy 1 500 ms: the caller (this thread) takes copy 0, the worker
     // copy 1 meanwhile, and the caller must then wait for it asleep (after 20 ms of polling), not poll a
     // core for 480 ms.
-    let copies = (0..2)
-        .map(|i| {
-            let delay = std::time::Duration::from_millis(if i == 1 { 500 } else { 20 });
-            Box::new(Slow { inner: envs::make("cartpole").unwrap(), delay }) as Box<dyn Env>
-        })
-        .collect();
+    let copies = vec![Faulty::boxed(usize::MAX, 20), Faulty::boxed(usize::MAX, 500)];
     let mut vec_env = VecEnv::from_envs(copies, 0, 2).unwrap();
     let expected = {
         let mut single = VecEnv::new("cartpole", 2, 0, 1).unwrap();
