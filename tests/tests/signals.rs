@@ -249,8 +249,13 @@ fn a_second_signal_exits_at_once() {
         &["--save-latest-frequency", "400", "--nr-hidden-units", "256"],
     );
     rlx_tests::wait_for_checkpoint(&run_dir, 400);
-    send("TERM", &child);
-    send("INT", &child);
+    // One shell sends both with its builtin `kill`, microseconds apart: two `kill` processes were far enough
+    // apart on a loaded machine (CI) that the first signal's stop had finished before the second came.
+    let status = Command::new("sh")
+        .args(["-c", "kill -s TERM \"$1\" && kill -s INT \"$1\"", "sh", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success(), "kill -s TERM, then INT");
     let started = Instant::now();
     let output = wait_or_kill(child, Duration::from_secs(30));
     assert_eq!(output.status.code(), Some(130), "{}", String::from_utf8_lossy(&output.stdout));
