@@ -51,12 +51,7 @@ fn main() -> Result<()> {
             }
         })
         .collect();
-    let reset = |sim: &mut Simulation| {
-        sim.data.reset();
-        let qpos = sim.qpos_with_uniform_noise(0.01);
-        let qvel = sim.qvel_with_uniform_noise(0.01);
-        sim.set_state(&qpos, &qvel);
-    };
+    let reset = |sim: &mut Simulation| sim.reset_with_uniform_noise(0.01);
     sims.iter_mut().for_each(reset);
     let falls = xml.starts_with("humanoid");
     let mut episode_steps = vec![0; sims.len()];

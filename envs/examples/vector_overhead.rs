@@ -65,12 +65,7 @@ fn main() -> Result<()> {
         space.sample(&mut rng, action);
     }
     let batch = |i: usize| &actions[(i % 256) * copies * dim..(i % 256 + 1) * copies * dim];
-    let reset = |sim: &mut Simulation| {
-        sim.data.reset();
-        let qpos = sim.qpos_with_uniform_noise(0.01);
-        let qvel = sim.qvel_with_uniform_noise(0.01);
-        sim.set_state(&qpos, &qvel);
-    };
+    let reset = |sim: &mut Simulation| sim.reset_with_uniform_noise(0.01);
     raw.iter_mut().for_each(reset);
     let falls = xml.starts_with("humanoid");
     let mut raw_lengths = vec![0usize; copies];

@@ -123,6 +123,16 @@ impl Simulation {
         self.data.forward();
     }
 
+    /// Gymnasium's Humanoid reset (Hopper's and Walker2d's with their own scale) on a bare simulation:
+    /// `mj_resetData`, the default pose and velocity plus U(-scale, scale) noise, `mj_forward`. The
+    /// raw-stepping examples reset with it, so they visit the kind of states the envs do.
+    pub fn reset_with_uniform_noise(&mut self, scale: f64) {
+        self.data.reset();
+        let qpos = self.qpos_with_uniform_noise(scale);
+        let qvel = self.qvel_with_uniform_noise(scale);
+        self.set_state(&qpos, &qvel);
+    }
+
     /// The default pose plus U(-scale, scale) noise per coordinate.
     pub fn qpos_with_uniform_noise(&mut self, scale: f64) -> Vec<f64> {
         let rng = &mut self.rng;
