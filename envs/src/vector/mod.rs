@@ -119,8 +119,8 @@ impl EnvArgs {
     }
 
     /// `--env-threads`, or where it is unset what is fast for this env: every core (at most one per copy)
-    /// where a step costs far more than the microseconds of handing it to a thread, the calling thread for classic
-    /// control (and for one copy).
+    /// where a step costs far more than the microseconds of handing it to a thread, the calling thread for
+    /// classic control (and for one copy).
     pub fn env_threads(&self) -> usize {
         if let Some(threads) = self.env_threads {
             return threads as usize;
