@@ -2,7 +2,11 @@
 //! `scripts/bench_torch_cnn.py` (same shapes, same steps). A policy and a critic torso (4 actions), each
 //! with Adam behind global-norm clipping, on minibatches of 256 random 4x84x84 frames: one minibatch step is
 //! a policy loss through the categorical head and a value loss, each minimised, side by side as in ppo. Acting is one sampled
-//! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass.
+//! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass, the
+//! arithmetic of each (GFLOP, counted from the layers' shapes) and what gemm multiplies per second on this
+//! machine's `THREADS` cores at once, measured right after: a step can take no less than its GFLOP at that
+//! rate (the "gemm floor"; its kernels run near the cores' FP32 peak, BENCHMARKS.md "Atari PPO training
+//! speed").
 //!
 //! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS] [ACTING_PASSES]`
 
@@ -79,8 +83,84 @@ fn main() -> anyhow::Result<()> {
         agent.act(acting_frames, &mut rng)?;
     }
     let acting_seconds = started.elapsed().as_secs_f64() / acting_passes as f64;
+    let (forward, backward) = nature_cnn_flop_per_image(image, actions);
+    let step_gflop = 2.0 * minibatch as f64 * (forward + backward) / 1e9;
+    let acting_gflop = 2.0 * 8.0 * forward / 1e9;
+    let gemm_gflops = gemm_rate(threads as usize);
     println!(
-        "{{\"threads\": {threads}, \"minibatch_step_seconds\": {step_seconds:.4}, \"acting_pass_seconds\": {acting_seconds:.5}}}"
+        "{{\"threads\": {threads}, \"minibatch_step_seconds\": {step_seconds:.4}, \"acting_pass_seconds\": {acting_seconds:.5}, \"minibatch_step_gflop\": {step_gflop:.3}, \"acting_pass_gflop\": {acting_gflop:.4}, \"gemm_gflops\": {gemm_gflops:.1}}}"
     );
     Ok(())
+}
+
+/// Floating-point operations (2 per multiply-add) of one torso for one frame: its forward pass, and its
+/// backward pass (every weight gradient, and the input gradient of every layer but the first, whose input
+/// is the frames).
+fn nature_cnn_flop_per_image([channels, height, width]: [usize; 3], outputs: usize) -> (f64, f64) {
+    let (mut channels, mut height, mut width) = (channels, height, width);
+    let (mut forward, mut input_gradients) = (0.0, 0.0);
+    for (index, (filters, kernel, stride)) in
+        [(32, 8, 4), (64, 4, 2), (64, 3, 1)].into_iter().enumerate()
+    {
+        (height, width) = ((height - kernel) / stride + 1, (width - kernel) / stride + 1);
+        let flop = 2.0 * (height * width * channels * kernel * kernel * filters) as f64;
+        forward += flop;
+        if index > 0 {
+            input_gradients += flop;
+        }
+        channels = filters;
+    }
+    let dense = 2.0 * (channels * height * width * 512 + 512 * outputs) as f64;
+    (forward + dense, forward + dense + input_gradients + dense)
+}
+
+/// GFLOP/s of `threads` threads at once, each multiplying 512 x 512 matrices with gemm on its own (the
+/// shape runs gemm's kernels at full speed): what the step's arithmetic can go at on these cores.
+fn gemm_rate(threads: usize) -> f64 {
+    const N: usize = 512;
+    const PRODUCTS: usize = 40;
+    // Every thread allocates its matrices and multiplies once before the clock starts.
+    let ready = std::sync::Barrier::new(threads + 1);
+    let started = std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                let (a, b, mut c) =
+                    (vec![0.5f32; N * N], vec![0.25f32; N * N], vec![0.0f32; N * N]);
+                for product in 0..=PRODUCTS {
+                    if product == 1 {
+                        ready.wait();
+                    }
+                    // SAFETY: all three matrices are N x N, row-major, as the strides say.
+                    unsafe {
+                        gemm::gemm(
+                            N,
+                            N,
+                            N,
+                            c.as_mut_ptr(),
+                            1,
+                            N as isize,
+                            true,
+                            a.as_ptr(),
+                            1,
+                            N as isize,
+                            b.as_ptr(),
+                            1,
+                            N as isize,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
+                    }
+                }
+                std::hint::black_box(&c);
+            });
+        }
+        ready.wait();
+        Instant::now()
+    });
+    let flop = (threads * PRODUCTS) as f64 * 2.0 * (N * N * N) as f64;
+    flop / started.elapsed().as_secs_f64() / 1e9
 }
