@@ -26,6 +26,7 @@ fn main() -> anyhow::Result<()> {
     let threads: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(2);
     let steps: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(16);
     let acting_passes: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(1024);
+    anyhow::ensure!(threads >= 1, "THREADS is the update's thread count, at least 1 (got 0)");
     envs::run::set_threads(Some(threads));
     let (image, actions, minibatch) = ([4, 84, 84], 4, 256);
     let obs_dim = image.iter().product::<usize>();
