@@ -87,7 +87,7 @@ fn main() -> anyhow::Result<()> {
     let (forward, backward) = nature_cnn_flop_per_image(image, actions);
     let step_gflop = 2.0 * minibatch as f64 * (forward + backward) / 1e9;
     let acting_gflop = 2.0 * 8.0 * forward / 1e9;
-    let gemm_gflops = gemm_rate(threads as usize);
+    let gemm_gflops = gemm_rate(threads as usize)?;
     println!(
         "{{\"threads\": {threads}, \"minibatch_step_seconds\": {step_seconds:.4}, \"acting_pass_seconds\": {acting_seconds:.5}, \"minibatch_step_gflop\": {step_gflop:.3}, \"acting_pass_gflop\": {acting_gflop:.4}, \"gemm_gflops\": {gemm_gflops:.1}}}"
     );
@@ -115,53 +115,38 @@ fn nature_cnn_flop_per_image([channels, height, width]: [usize; 3], outputs: usi
     (forward + dense, forward + dense + input_gradients + dense)
 }
 
-/// GFLOP/s of `threads` threads at once, each multiplying 512 x 512 matrices with gemm on its own (the
-/// shape runs gemm's kernels at full speed): what the step's arithmetic can go at on these cores.
-fn gemm_rate(threads: usize) -> f64 {
+/// GFLOP/s of `threads` threads at once, each multiplying 512 x 512 matrices on its own (candle's matmul,
+/// gemm's kernels on one thread each after `set_threads`; the shape runs them at full speed): what the
+/// step's arithmetic can go at on these cores.
+fn gemm_rate(threads: usize) -> anyhow::Result<f64> {
     const N: usize = 512;
     const PRODUCTS: usize = 40;
-    // Every thread allocates its matrices and multiplies once before the clock starts.
+    let a = Tensor::full(0.5f32, (N, N), &candle_core::Device::Cpu)?;
+    let b = Tensor::full(0.25f32, (N, N), &candle_core::Device::Cpu)?;
+    // Every thread multiplies once before the clock starts, and waits for the others even if that failed.
     let ready = std::sync::Barrier::new(threads + 1);
-    let started = std::thread::scope(|scope| {
-        for _ in 0..threads {
-            scope.spawn(|| {
-                let (a, b, mut c) =
-                    (vec![0.5f32; N * N], vec![0.25f32; N * N], vec![0.0f32; N * N]);
-                for product in 0..=PRODUCTS {
-                    if product == 1 {
-                        ready.wait();
+    let (started, results) = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| -> candle_core::Result<()> {
+                    let warm_up = a.matmul(&b);
+                    ready.wait();
+                    warm_up?;
+                    for _ in 0..PRODUCTS {
+                        std::hint::black_box(a.matmul(&b)?);
                     }
-                    // SAFETY: all three matrices are N x N, row-major, as the strides say.
-                    unsafe {
-                        gemm::gemm(
-                            N,
-                            N,
-                            N,
-                            c.as_mut_ptr(),
-                            1,
-                            N as isize,
-                            true,
-                            a.as_ptr(),
-                            1,
-                            N as isize,
-                            b.as_ptr(),
-                            1,
-                            N as isize,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        );
-                    }
-                }
-                std::hint::black_box(&c);
-            });
-        }
+                    Ok(())
+                })
+            })
+            .collect();
         ready.wait();
-        Instant::now()
+        let started = Instant::now();
+        (started, workers.into_iter().map(|worker| worker.join()).collect::<Vec<_>>())
     });
+    let elapsed = started.elapsed().as_secs_f64();
+    for result in results {
+        result.map_err(|_| anyhow::anyhow!("a gemm-rate thread panicked"))??;
+    }
     let flop = (threads * PRODUCTS) as f64 * 2.0 * (N * N * N) as f64;
-    flop / started.elapsed().as_secs_f64() / 1e9
+    Ok(flop / elapsed / 1e9)
 }
