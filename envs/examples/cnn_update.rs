@@ -11,6 +11,7 @@
 //! `cargo run --release -p envs --example cnn_update [THREADS] [MINIBATCH_STEPS] [ACTING_PASSES]`
 
 use candle_core::Tensor;
+use envs::nn::cnn::NATURE_CNN_CONVS;
 use envs::nn::{batch, side_by_side, ActorCritic};
 use envs::ObservationIndices;
 use rand::{Rng, SeedableRng};
@@ -100,9 +101,7 @@ fn main() -> anyhow::Result<()> {
 fn nature_cnn_flop_per_image([channels, height, width]: [usize; 3], outputs: usize) -> (f64, f64) {
     let (mut channels, mut height, mut width) = (channels, height, width);
     let (mut forward, mut input_gradients) = (0.0, 0.0);
-    for (index, (filters, kernel, stride)) in
-        [(32, 8, 4), (64, 4, 2), (64, 3, 1)].into_iter().enumerate()
-    {
+    for (index, (filters, kernel, stride)) in NATURE_CNN_CONVS.into_iter().enumerate() {
         (height, width) = ((height - kernel) / stride + 1, (width - kernel) / stride + 1);
         let flop = 2.0 * (height * width * channels * kernel * kernel * filters) as f64;
         forward += flop;

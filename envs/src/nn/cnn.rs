@@ -56,6 +56,9 @@ impl Conv {
     }
 }
 
+/// The Nature CNN's convolutions, first to last: (filters, kernel, stride).
+pub const NATURE_CNN_CONVS: [(usize, usize, usize); 3] = [(32, 8, 4), (64, 4, 2), (64, 3, 1)];
+
 /// pixels / 255 -> 32 8x8 filters stride 4 -> 64 4x4 stride 2 -> 64 3x3 stride 1 -> 512 units, ReLU after
 /// each, then a linear output layer.
 pub struct NatureCnn {
@@ -76,7 +79,7 @@ impl NatureCnn {
         let sqrt2 = std::f64::consts::SQRT_2;
         let mut shapes = Vec::new();
         let (mut channels, mut height, mut width) = (channels, height, width);
-        for (filters, kernel, stride) in [(32, 8, 4), (64, 4, 2), (64, 3, 1)] {
+        for (filters, kernel, stride) in NATURE_CNN_CONVS {
             let shape = ConvShape { channels, height, width, filters, kernel, stride };
             (height, width) = shape.output_size().map_err(|e| {
                 candle_core::Error::Msg(format!(
