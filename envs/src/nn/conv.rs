@@ -22,6 +22,9 @@
 use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
+#[cfg(target_arch = "x86_64")]
+mod frames;
+
 /// How an image's values are ordered: (channels, height, width), as envs give frames, or (height, width,
 /// channels), as the layers here pass activations on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -227,8 +230,23 @@ impl ConvRelu {
         }
     }
 
-    /// The forward pass of whole images into their output rows (which hold the bias), chunk by chunk.
-    fn forward_images(&self, images: &[f32], weights: &[f32], out: &mut [f32]) {
+    /// Whether this layer reads its patches in place with the first-layer kernels of [`frames`] rather
+    /// than through im2col and gemm.
+    fn reads_frames_in_place(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return frames::applies(&self.shape, self.input_layout);
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    /// The forward pass of whole images into their output rows, chunk by chunk. `weights` is the
+    /// transposed matrix of [`Self::weight_matrix`], times the input scale when the frames are read in
+    /// place.
+    fn forward_images(&self, images: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.reads_frames_in_place() {
+            return frames::forward(&self.shape, images, weights, bias, out);
+        }
         let filters = self.shape.filters;
         let patch = self.shape.patch_len();
         let chunk = self.shape.chunk_images();
@@ -241,18 +259,21 @@ impl ConvRelu {
             let rows = chunk_out.len() / filters;
             let cols = &mut cols[..rows * patch];
             self.im2col(chunk_images, cols);
-            // out (rows x filters) += scale * cols (rows x patch) W^T (patch x filters)
+            // out (rows x filters) = scale * cols (rows x patch) W^T (patch x filters)
             super::matmul_scaled(
                 (rows, filters, patch),
                 chunk_out,
-                true,
+                false,
                 self.input_scale,
                 cols,
                 (patch as isize, 1),
                 weights,
                 (filters as isize, 1),
             );
-            chunk_out.iter_mut().for_each(|v| *v = v.max(0.0));
+            // The bias and the ReLU in one pass, while the chunk's outputs are still cached.
+            for row in chunk_out.chunks_exact_mut(filters) {
+                row.iter_mut().zip(bias).for_each(|(v, b)| *v = (*v + b).max(0.0));
+            }
         }
         give_back(0, cols);
     }
@@ -270,6 +291,16 @@ impl ConvRelu {
     ) {
         let filters = self.shape.filters;
         let patch = self.shape.patch_len();
+        #[cfg(target_arch = "x86_64")]
+        if dimages.is_none() && self.reads_frames_in_place() {
+            for row in dz.chunks_exact(filters) {
+                db.iter_mut().zip(row).for_each(|(sum, g)| *sum += g);
+            }
+            let mut unscaled = vec![0.0; dw_t.len()];
+            frames::weight_gradient(&self.shape, images, dz, &mut unscaled);
+            dw_t.iter_mut().zip(&unscaled).for_each(|(sum, g)| *sum += self.input_scale * g);
+            return;
+        }
         let chunk = self.shape.chunk_images();
         let positions = self.shape.positions();
         let mut cols = scratch(0, chunk * positions * patch);
@@ -402,20 +433,19 @@ impl ConvRelu {
         parallel: bool,
     ) -> Vec<f32> {
         let images = x.len() / self.shape.input_len();
-        let weights = self.weight_matrix(weight);
-        // Each output row starts as the bias the gemm adds onto: written once, not zeroed first.
-        let mut y = Vec::with_capacity(images * self.shape.output_len());
-        for _ in 0..images * self.shape.positions() {
-            y.extend_from_slice(bias);
+        let mut weights = self.weight_matrix(weight);
+        if self.reads_frames_in_place() {
+            weights.iter_mut().for_each(|w| *w *= self.input_scale);
         }
+        let mut y = vec![0.0; images * self.shape.output_len()];
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
         let (y_first, y_second) = y.split_at_mut(split * self.shape.output_len());
         let weights = &weights;
         both(
             parallel && images > 1,
-            || self.forward_images(x_first, weights, y_first),
-            || self.forward_images(x_second, weights, y_second),
+            || self.forward_images(x_first, weights, bias, y_first),
+            || self.forward_images(x_second, weights, bias, y_second),
         );
         match self.output_layout {
             ImageLayout::ChannelsLast => y,
@@ -564,6 +594,23 @@ mod tests {
             (ConvShape { channels: 4, height: 36, width: 36, filters: 8, kernel: 8, stride: 4 }, 3),
             (ConvShape { channels: 2, height: 7, width: 6, filters: 3, kernel: 2, stride: 1 }, 1),
             (ConvShape { channels: 6, height: 9, width: 9, filters: 4, kernel: 4, stride: 2 }, 2),
+            // The first layer's kernels (32 filters): a short last tile of positions, and kernel rows
+            // longer than one weight-gradient tile.
+            (
+                ConvShape { channels: 4, height: 36, width: 40, filters: 32, kernel: 8, stride: 4 },
+                3,
+            ),
+            (
+                ConvShape {
+                    channels: 2,
+                    height: 49,
+                    width: 82,
+                    filters: 32,
+                    kernel: 10,
+                    stride: 3,
+                },
+                2,
+            ),
         ]
     }
 
@@ -687,13 +734,53 @@ mod tests {
         assert!(grads.get(&x).is_none());
     }
 
+    /// With frames that track no gradient (a torso's first layer, where 32 filters run on the kernels of
+    /// [`frames`]), the weight and bias gradients still match candle's conv2d and autograd.
+    #[test]
+    fn conv_relu_matches_candle_gradients_for_untracked_frames() {
+        for (s, images) in cases() {
+            let (c, h, w) = (s.channels, s.height, s.width);
+            let x =
+                tensor(images * s.input_len(), 3.0, 0.3, &[images, s.input_len()]).abs().unwrap();
+            let weight = Var::from_tensor(&tensor(
+                s.filters * s.patch_len(),
+                0.05,
+                1.3,
+                &[s.filters, c, s.kernel, s.kernel],
+            ))
+            .unwrap();
+            let bias =
+                Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
+            let x_nchw = x.reshape((images, c, h, w)).unwrap();
+            let expected = reference(&x_nchw, &weight, &bias, &s, 1.0 / 255.0);
+            let probe = tensor(expected.elem_count(), 0.01, 2.1, expected.dims());
+            let expected_grads =
+                (&expected * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let op = ConvRelu {
+                shape: s,
+                input_layout: ImageLayout::ChannelsFirst,
+                input_scale: 1.0 / 255.0,
+                output_layout: ImageLayout::ChannelsLast,
+            };
+            let y = x.apply_op3(weight.as_tensor(), bias.as_tensor(), op).unwrap();
+            assert!(close(&y, &expected, 1e-4), "{s:?} forward");
+            let grads = (&y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            for (var, name) in [(&weight, "dW"), (&bias, "db")] {
+                let (got, expected) = (grads.get(var).unwrap(), expected_grads.get(var).unwrap());
+                assert!(close(got, expected, 1e-4), "{s:?} {name}");
+            }
+        }
+    }
+
     /// The halves on two threads give the same bits as on one: `--threads` never changes a run.
     #[test]
     fn conv_relu_gives_the_same_bits_on_one_and_two_threads() {
-        for (s, images) in cases() {
+        let layouts = [ImageLayout::ChannelsLast, ImageLayout::ChannelsFirst];
+        for ((s, images), input_layout) in cases().into_iter().flat_map(|c| layouts.map(|l| (c, l)))
+        {
             let op = ConvRelu {
                 shape: s,
-                input_layout: ImageLayout::ChannelsLast,
+                input_layout,
                 input_scale: 1.0,
                 output_layout: ImageLayout::ChannelsFirst,
             };
@@ -704,10 +791,13 @@ mod tests {
             let (one, two) = (op.forward(&x, &w, &b, false), op.forward(&x, &w, &b, true));
             assert_eq!(one, two);
             let dy: Vec<f32> = (0..one.len()).map(|i| (i as f32 * 0.37).cos()).collect();
-            let one = op.backward((&x, &w, &one, &dy), true, false);
-            let two = op.backward((&x, &w, &two, &dy), true, true);
-            assert_eq!(one, two, "{s:?}");
-            assert!(one.1.iter().any(|&g| g != 0.0));
+            // With and without the input's gradient (the first layer's weight gradient has its own path).
+            for input_gradient in [true, false] {
+                let one = op.backward((&x, &w, &one, &dy), input_gradient, false);
+                let two = op.backward((&x, &w, &two, &dy), input_gradient, true);
+                assert_eq!(one, two, "{s:?}");
+                assert!(one.1.iter().any(|&g| g != 0.0));
+            }
         }
     }
 
