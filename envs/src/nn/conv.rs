@@ -23,6 +23,8 @@ use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
 #[cfg(target_arch = "x86_64")]
+mod channels_last;
+#[cfg(target_arch = "x86_64")]
 mod frames;
 
 /// How an image's values are ordered: (channels, height, width), as envs give frames, or (height, width,
@@ -230,13 +232,26 @@ impl ConvRelu {
         }
     }
 
-    /// Whether this layer reads its patches in place with the first-layer kernels of [`frames`] rather
-    /// than through im2col and gemm.
-    fn reads_frames_in_place(&self) -> bool {
+    /// Whether this layer reads its patches in place, with the kernels of [`frames`] (the first layer) or
+    /// [`channels_last`] (the others), rather than through im2col and gemm.
+    fn reads_patches_in_place(&self) -> bool {
         #[cfg(target_arch = "x86_64")]
-        return frames::applies(&self.shape, self.input_layout);
+        return frames::applies(&self.shape, self.input_layout)
+            || channels_last::applies(&self.shape, self.input_layout);
         #[cfg(not(target_arch = "x86_64"))]
         false
+    }
+
+    /// The weights as a (filters x patch) matrix, its columns in the patch rows' order, times the input
+    /// scale: what the in-place input gradient multiplies the output gradients by.
+    fn weight_rows(&self, w: &[f32]) -> Vec<f32> {
+        let patch = self.shape.patch_len();
+        let offsets: Vec<usize> = (0..patch).map(|p| self.pytorch_offset(p)).collect();
+        let mut rows = Vec::with_capacity(w.len());
+        for filter in w.chunks_exact(patch) {
+            rows.extend(offsets.iter().map(|&offset| self.input_scale * filter[offset]));
+        }
+        rows
     }
 
     /// The forward pass of whole images into their output rows, chunk by chunk. `weights` is the
@@ -244,8 +259,15 @@ impl ConvRelu {
     /// place.
     fn forward_images(&self, images: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if self.reads_frames_in_place() {
-            return frames::forward(&self.shape, images, weights, bias, out);
+        if self.reads_patches_in_place() {
+            return match self.input_layout {
+                ImageLayout::ChannelsFirst => {
+                    frames::forward(&self.shape, images, weights, bias, out)
+                }
+                ImageLayout::ChannelsLast => {
+                    channels_last::forward(&self.shape, images, weights, bias, out)
+                }
+            };
         }
         let filters = self.shape.filters;
         let patch = self.shape.patch_len();
@@ -284,21 +306,34 @@ impl ConvRelu {
     fn backward_images(
         &self,
         images: &[f32],
-        weights: &[f32],
+        (weights, weight_rows): (&[f32], Option<&[f32]>),
         dz: &[f32],
         (dw_t, db): (&mut [f32], &mut [f32]),
         mut dimages: Option<&mut [f32]>,
     ) {
         let filters = self.shape.filters;
         let patch = self.shape.patch_len();
+        // In place: the first layer has no input gradient kernel (its input is the frames).
         #[cfg(target_arch = "x86_64")]
-        if dimages.is_none() && self.reads_frames_in_place() {
+        if self.reads_patches_in_place()
+            && (dimages.is_none() || self.input_layout == ImageLayout::ChannelsLast)
+        {
             for row in dz.chunks_exact(filters) {
                 db.iter_mut().zip(row).for_each(|(sum, g)| *sum += g);
             }
             let mut unscaled = vec![0.0; dw_t.len()];
-            frames::weight_gradient(&self.shape, images, dz, &mut unscaled);
+            match self.input_layout {
+                ImageLayout::ChannelsFirst => {
+                    frames::weight_gradient(&self.shape, images, dz, &mut unscaled)
+                }
+                ImageLayout::ChannelsLast => {
+                    channels_last::weight_gradient(&self.shape, images, dz, &mut unscaled)
+                }
+            }
             dw_t.iter_mut().zip(&unscaled).for_each(|(sum, g)| *sum += self.input_scale * g);
+            if let (Some(dimages), Some(rows)) = (dimages, weight_rows) {
+                channels_last::input_gradient(&self.shape, dz, rows, dimages);
+            }
             return;
         }
         let chunk = self.shape.chunk_images();
@@ -434,7 +469,7 @@ impl ConvRelu {
     ) -> Vec<f32> {
         let images = x.len() / self.shape.input_len();
         let mut weights = self.weight_matrix(weight);
-        if self.reads_frames_in_place() {
+        if self.reads_patches_in_place() {
             weights.iter_mut().for_each(|w| *w *= self.input_scale);
         }
         let mut y = vec![0.0; images * self.shape.output_len()];
@@ -482,9 +517,14 @@ impl ConvRelu {
             }
             None => (None, None),
         };
-        let weights = &weights;
+        // The in-place input gradient reads the weights by rows, not transposed.
+        let weight_rows = (input_gradient
+            && self.reads_patches_in_place()
+            && self.input_layout == ImageLayout::ChannelsLast)
+            .then(|| self.weight_rows(weight));
+        let weights = (weights.as_slice(), weight_rows.as_deref());
         let half = |x: &[f32], dz: &[f32], dx: Option<&mut [f32]>| {
-            let (mut dw, mut db) = (vec![0.0; weights.len()], vec![0.0; filters]);
+            let (mut dw, mut db) = (vec![0.0; weights.0.len()], vec![0.0; filters]);
             self.backward_images(x, weights, dz, (&mut dw, &mut db), dx);
             (dw, db)
         };
@@ -610,6 +650,20 @@ mod tests {
                     stride: 3,
                 },
                 2,
+            ),
+            // The later layers' kernels (64 filters over channels-last images): the Nature CNN's last
+            // layer, and overlapping patches with a short last tile of positions.
+            (ConvShape { channels: 64, height: 9, width: 9, filters: 64, kernel: 3, stride: 1 }, 2),
+            (
+                ConvShape {
+                    channels: 32,
+                    height: 12,
+                    width: 10,
+                    filters: 64,
+                    kernel: 4,
+                    stride: 2,
+                },
+                3,
             ),
         ]
     }
