@@ -10,6 +10,9 @@ use super::{f32_slice, init, matmul, with_f32, Tanh};
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 
+#[cfg(target_arch = "x86_64")]
+mod few_rows;
+
 pub struct FusedLinear;
 
 impl CustomOp3 for FusedLinear {
@@ -43,6 +46,11 @@ impl CustomOp3 for FusedLinear {
         let mut y: Vec<f32> = Vec::with_capacity(rows * outputs);
         for _ in 0..rows {
             y.extend_from_slice(b);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if few_rows::applies(rows, inputs, outputs) {
+            few_rows::add_product(x, w, &mut y, (rows, inputs, outputs));
+            return Ok((CpuStorage::F32(y), Shape::from((rows, outputs))));
         }
         matmul(
             (rows, outputs, inputs),
@@ -338,6 +346,23 @@ mod tests {
         let grads =
             layer.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(grads.get(&w).is_none() && grads.get(&b).is_none() && grads.get(&x).is_some());
+    }
+
+    /// A few rows through a layer large enough for the few-rows kernel (an acting pass through the Nature
+    /// CNN's hidden layer) give candle's matmul + broadcast add too, for every row count it takes.
+    #[test]
+    fn a_few_rows_through_a_large_layer_match_candles_own_ops() {
+        let device = Device::Cpu;
+        let (inputs, outputs) = (1100, 960);
+        let w =
+            Tensor::from_vec(values(inputs * outputs, 0.03), (inputs, outputs), &device).unwrap();
+        let b = Tensor::from_vec(values(outputs, 0.3), outputs, &device).unwrap();
+        for rows in [1, 3, 8, 9] {
+            let x = Tensor::from_vec(values(rows * inputs, 0.1), (rows, inputs), &device).unwrap();
+            let fused = x.apply_op3(&w, &b, FusedLinear).unwrap();
+            let reference = x.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+            assert!(close(&fused, &reference, 1e-4), "{rows} rows");
+        }
     }
 
     /// PyTorch's default bounds: every weight and bias within 1/sqrt(fan_in), and not all tiny.
