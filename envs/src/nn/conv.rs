@@ -10,6 +10,12 @@
 //! and, only where the input tracks a gradient (not for the frames themselves), `dx = col2im(scale * dz W)`,
 //! with `dz` the output gradient masked by the ReLU.
 //!
+//! On x86-64 CPUs with AVX-512 the Nature CNN's layers skip the patch matrix: [`frames`] (the first
+//! layer: 32 filters over channels-first frames) and [`channels_last`] (64 filters over channels-last
+//! activations) read each patch where it lies in the image, keeping a tile of sums in registers, and
+//! add the input gradient straight onto the pixels. The same products, summed in another order: they
+//! agree with the im2col path (which other shapes and CPUs take) to rounding.
+//!
 //! Activations are channels-last (each position's channels adjacent), so a patch row is `kernel` contiguous
 //! copies of `kernel x channels` values; the first layer reads the env's channels-first frames, and `scale`
 //! folds the frames' /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
@@ -255,7 +261,7 @@ impl ConvRelu {
     }
 
     /// The forward pass of whole images into their output rows, chunk by chunk. `weights` is the
-    /// transposed matrix of [`Self::weight_matrix`], times the input scale when the frames are read in
+    /// transposed matrix of [`Self::weight_matrix`], times the input scale when the patches are read in
     /// place.
     fn forward_images(&self, images: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
