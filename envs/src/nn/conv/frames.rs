@@ -1,8 +1,8 @@
 //! The first layer of an Atari torso, 32 filters over the env's channels-first frames, as AVX-512 kernels
 //! that read each patch straight from the frames instead of copying it into a patch matrix first.
 //!
-//! Through im2col and gemm this layer ran at half the FP32 peak while the other two ran at 75-90%
-//! (BENCHMARKS.md, "Atari PPO training speed", run 13): its patch rows are hundreds of 8-value copies per
+//! Through im2col and gemm this layer ran at half of gemm's peak rate, the other two at 65-90% of it
+//! (BENCHMARKS.md, "Atari PPO training speed", run 13): its patch rows are 32 copies of 8 values per
 //! output position, and 32 filters fill only half of the 64 rows of gemm's widest kernel tile. Here the
 //! forward pass keeps the 32 filter sums of a few output positions of one output row in registers (two
 //! 16-lane vectors each) while it walks the patch: per weight row (one input pixel of the patch, its 32
