@@ -438,11 +438,7 @@ fn transposed(values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
     for (image, out) in
         values.chunks_exact(rows * columns).zip(out.chunks_exact_mut(rows * columns))
     {
-        for (r, row) in image.chunks_exact(columns).enumerate() {
-            for (c, &value) in row.iter().enumerate() {
-                out[c * rows + r] = value;
-            }
-        }
+        super::transpose_into(image, (rows, columns), out);
     }
     out
 }

@@ -77,20 +77,40 @@ impl CustomOp3 for FusedLinear {
         let outputs = w.dim(1)?;
         with_f32(op, dy, |dy_data| {
             let dx = if x.track_op() {
-                // dx (rows x inputs) = dy (rows x outputs) W^T (outputs x inputs)
                 let mut dx = vec![0.0f32; rows * inputs];
+                let dy_strides = (outputs as isize, 1);
                 with_f32(op, w, |w_data| {
-                    let w_t = (1, outputs as isize);
-                    let dy_strides = (outputs as isize, 1);
-                    matmul(
-                        (rows, inputs, outputs),
-                        &mut dx,
-                        false,
-                        dy_data,
-                        dy_strides,
-                        w_data,
-                        w_t,
-                    );
+                    if inputs >= 4 * rows {
+                        // Weights far larger than the gradient (the CNN's 3136 x 512 hidden layer on a
+                        // minibatch of 256): gemm packs the weights read across their rows slowly, so
+                        // dx^T (inputs x rows) = W (inputs x outputs) dy^T (outputs x rows) reads them
+                        // along, then transposed: 1.3x faster at 256 rows, 3.5x at DQN's 32.
+                        let mut dx_t = vec![0.0f32; rows * inputs];
+                        let dy_t = (1, outputs as isize);
+                        let w_strides = (outputs as isize, 1);
+                        matmul(
+                            (inputs, rows, outputs),
+                            &mut dx_t,
+                            false,
+                            w_data,
+                            w_strides,
+                            dy_data,
+                            dy_t,
+                        );
+                        super::transpose_into(&dx_t, (inputs, rows), &mut dx);
+                    } else {
+                        // dx (rows x inputs) = dy (rows x outputs) W^T (outputs x inputs)
+                        let w_t = (1, outputs as isize);
+                        matmul(
+                            (rows, inputs, outputs),
+                            &mut dx,
+                            false,
+                            dy_data,
+                            dy_strides,
+                            w_data,
+                            w_t,
+                        );
+                    }
                     Ok(())
                 })?;
                 Some(Tensor::from_vec(dx, (rows, inputs), x.device())?)
@@ -321,35 +341,38 @@ mod tests {
     use candle_core::Device;
 
     /// Forward and every gradient agree with candle's own matmul + broadcast add, and frozen weights get
-    /// no gradient while the input still does.
+    /// no gradient while the input still does. Two shapes: the input gradient as `dy W^T`, and for many
+    /// more inputs than rows as the transpose of `W dy^T`.
     #[test]
     fn fused_linear_matches_candles_own_ops() {
         let device = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::from_vec(values(5 * 3, 0.1), (5, 3), &device).unwrap())
-            .unwrap();
-        let w = Var::from_tensor(&Tensor::from_vec(values(3 * 4, 0.05), (3, 4), &device).unwrap())
-            .unwrap();
-        let b = Var::from_tensor(&Tensor::from_vec(values(4, 0.3), 4, &device).unwrap()).unwrap();
-        let weights = Tensor::from_vec(values(5 * 4, 0.2), (5, 4), &device).unwrap();
-        let fused = x.as_tensor().apply_op3(w.as_tensor(), b.as_tensor(), FusedLinear).unwrap();
-        let reference =
-            x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
-        assert!(close(&fused, &reference, 1e-5));
-        let fused_grads = (fused * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        let reference_grads =
-            (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        for var in [&x, &w, &b] {
-            let (ours, theirs) = (fused_grads.get(var).unwrap(), reference_grads.get(var).unwrap());
-            assert!(close(ours, theirs, 1e-5), "gradient of {:?}", var.dims());
+        for (rows, inputs, outputs) in [(5, 3, 4), (3, 37, 5)] {
+            let tensor = |n: usize, scale: f32, shape: &[usize]| {
+                Tensor::from_vec(values(n, scale), shape, &device).unwrap()
+            };
+            let x = Var::from_tensor(&tensor(rows * inputs, 0.1, &[rows, inputs])).unwrap();
+            let w = Var::from_tensor(&tensor(inputs * outputs, 0.05, &[inputs, outputs])).unwrap();
+            let b = Var::from_tensor(&tensor(outputs, 0.3, &[outputs])).unwrap();
+            let weights = tensor(rows * outputs, 0.2, &[rows, outputs]);
+            let fused = x.as_tensor().apply_op3(w.as_tensor(), b.as_tensor(), FusedLinear).unwrap();
+            let reference =
+                x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+            assert!(close(&fused, &reference, 1e-5));
+            let fused_grads = (fused * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let reference_grads =
+                (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            for var in [&x, &w, &b] {
+                let (ours, theirs) =
+                    (fused_grads.get(var).unwrap(), reference_grads.get(var).unwrap());
+                assert!(close(ours, theirs, 1e-5), "gradient of {:?}", var.dims());
+            }
+            let layer = Linear { weight: w.clone(), bias: b.clone() };
+            let grads =
+                layer.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(grads.get(&w).is_none() && grads.get(&b).is_none() && grads.get(&x).is_some());
         }
-        let layer = Linear { weight: w.clone(), bias: b.clone() };
-        let grads =
-            layer.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(grads.get(&w).is_none() && grads.get(&b).is_none() && grads.get(&x).is_some());
     }
 
-    /// A few rows through a layer large enough for the few-rows kernel (an acting pass through the Nature
-    /// CNN's hidden layer) give candle's matmul + broadcast add too, for every row count it takes.
     #[test]
     fn a_few_rows_through_a_large_layer_match_candles_own_ops() {
         let device = Device::Cpu;

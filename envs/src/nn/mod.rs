@@ -49,7 +49,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;
 
 /// log(2 pi) / 2, the constant of every Gaussian log-density.
@@ -106,7 +106,7 @@ pub fn on_two_threads<A: Send, B: Send>(
     match pool {
         Some(pool) => {
             let (sender, receiver) = std::sync::mpsc::sync_channel(1);
-            pool.in_place_scope(|scope| {
+            let results = pool.in_place_scope(|scope| {
                 scope.spawn(move |_| {
                     let _ = sender.send(in_two_way_split(there));
                 });
@@ -114,7 +114,9 @@ pub fn on_two_threads<A: Send, B: Send>(
                 let theirs = wait_briefly_then_block(&receiver)
                     .expect("the second thread of a two-way split panicked");
                 (mine, theirs)
-            })
+            });
+            keep_warm(pool);
+            results
         }
         None => std::thread::scope(|scope| {
             let there = scope.spawn(|| in_two_way_split(there));
@@ -124,11 +126,19 @@ pub fn on_two_threads<A: Send, B: Send>(
     }
 }
 
-/// The value on `receiver`, polled for up to 50 us before blocking on it. The other half of a split most
-/// often ends within microseconds of this one, and a thread put to sleep is woken by the kernel tens of
-/// microseconds later on this VM: polling made SAC's update 1.3x faster at 64 units and 1.07x at 256
-/// (BENCHMARKS.md, "Two-way splits without sleeping"). A thread of our own that also polled for its next
-/// job measured the same, so rayon's pool stays.
+/// How long a thread of a two-way split spins, on the other half's result or on the next split, before it
+/// polls with the core yielded in between (an env worker may want it).
+const SPLIT_SPIN: std::time::Duration = std::time::Duration::from_micros(50);
+/// How long it polls before it sleeps until woken. A sleeping thread is woken tens to hundreds of
+/// microseconds late on this VM: the second thread of a CNN acting pass started 53-363 us late on average
+/// when rayon's pool let it sleep between passes, a tenth of a 2.5 ms pass (BENCHMARKS.md, "Atari PPO
+/// training speed", run 15). Polling costs no core that anything else wants: it yields after the spin.
+const SPLIT_POLL_BEFORE_SLEEP: std::time::Duration = std::time::Duration::from_millis(1);
+
+/// The value on `receiver`: spun on, then polled with the core yielded, then blocked on. The other half of
+/// a split most often ends within microseconds of this one, and a thread put to sleep is woken by the
+/// kernel tens of microseconds later or more on this VM: polling made SAC's update 1.3x faster at 64 units
+/// and 1.07x at 256 (BENCHMARKS.md, "Two-way splits without sleeping").
 fn wait_briefly_then_block<T>(
     receiver: &std::sync::mpsc::Receiver<T>,
 ) -> Result<T, std::sync::mpsc::RecvError> {
@@ -142,10 +152,46 @@ fn wait_briefly_then_block<T>(
                 Err(TryRecvError::Empty) => std::hint::spin_loop(),
             }
         }
-        if started.elapsed() > std::time::Duration::from_micros(50) {
+        let waited = started.elapsed();
+        if waited > SPLIT_POLL_BEFORE_SLEEP {
             return receiver.recv();
         }
+        if waited > SPLIT_SPIN {
+            std::thread::yield_now();
+        }
     }
+}
+
+/// Whether the second thread is in [`keep_warm`]'s job.
+static KEEPING_WARM: AtomicBool = AtomicBool::new(false);
+
+/// Keeps the second thread of the two-way splits looking for the next split for
+/// [`SPLIT_POLL_BEFORE_SLEEP`] after each one, rather than in rayon's idle loop, which puts it to sleep
+/// after a few tens of microseconds. One such job at a time: the next split runs inside it (rayon's
+/// `yield_now` executes pending jobs), and it ends once no split has come for that long.
+fn keep_warm(pool: &'static rayon::ThreadPool) {
+    if KEEPING_WARM.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    pool.spawn(|| {
+        let mut idle_since = std::time::Instant::now();
+        loop {
+            match rayon::yield_now() {
+                Some(rayon::Yield::Executed) => idle_since = std::time::Instant::now(),
+                _ => {
+                    let idle = idle_since.elapsed();
+                    if idle > SPLIT_POLL_BEFORE_SLEEP {
+                        break;
+                    }
+                    match idle > SPLIT_SPIN {
+                        true => std::thread::yield_now(),
+                        false => std::hint::spin_loop(),
+                    }
+                }
+            }
+        }
+        KEEPING_WARM.store(false, Ordering::Release);
+    });
 }
 
 /// Runs `first` and `second`, side by side on two threads when the update has two ([`set_matmul_threads`])
@@ -267,6 +313,107 @@ pub(crate) fn matmul_scaled(
     matmul_on(None, shape, dst, accumulate, scale, (lhs, lhs_strides), (rhs, rhs_strides))
 }
 
+/// `values` (rows x columns, row-major) transposed into `out` (columns x rows), in 8 x 8 tiles: a tile's
+/// 8 rows are read and its 8 columns written as whole 32-byte pieces (with AVX, as 8 vectors shuffled in
+/// registers), where a plain double loop writes each value to another cache line. On the CNN's shapes
+/// (the hidden layer's 256 x 3136; 256 images of 49 x 64): 0.5-1.8 ms a plain loop, 0.2-0.3 ms with AVX.
+pub(crate) fn transpose_into(values: &[f32], shape: (usize, usize), out: &mut [f32]) {
+    transpose_in_tiles(values, shape, out, true);
+}
+
+/// [`transpose_into`], its tiles shuffled with AVX when `allow_avx` and the CPU has it (the tests run
+/// both ways).
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+fn transpose_in_tiles(
+    values: &[f32],
+    (rows, columns): (usize, usize),
+    out: &mut [f32],
+    allow_avx: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    let with_avx = allow_avx && std::arch::is_x86_feature_detected!("avx");
+    const TILE: usize = 8;
+    assert!(values.len() == rows * columns && out.len() == rows * columns);
+    let (tiled_rows, tiled_columns) = (rows / TILE * TILE, columns / TILE * TILE);
+    for r0 in (0..tiled_rows).step_by(TILE) {
+        for c0 in (0..tiled_columns).step_by(TILE) {
+            #[cfg(target_arch = "x86_64")]
+            if with_avx {
+                // SAFETY: the CPU has AVX; the tile's rows and columns lie inside the slices (the assert
+                // above and the tiled bounds).
+                unsafe {
+                    transpose_tile_avx(
+                        values,
+                        columns,
+                        r0 * columns + c0,
+                        out,
+                        rows,
+                        c0 * rows + r0,
+                    )
+                };
+                continue;
+            }
+            let mut tile = [[0.0f32; TILE]; TILE];
+            for (i, row) in tile.iter_mut().enumerate() {
+                row.copy_from_slice(&values[(r0 + i) * columns + c0..][..TILE]);
+            }
+            for j in 0..TILE {
+                let column = &mut out[(c0 + j) * rows + r0..][..TILE];
+                for (i, value) in column.iter_mut().enumerate() {
+                    *value = tile[i][j];
+                }
+            }
+        }
+    }
+    // The ragged edges: the last columns of the tiled rows, then the last rows whole.
+    for r in 0..rows {
+        let first_column = if r < tiled_rows { tiled_columns } else { 0 };
+        for c in first_column..columns {
+            out[c * rows + r] = values[r * columns + c];
+        }
+    }
+}
+
+/// One 8 x 8 tile of [`transpose_into`]: the 8 rows from `values[from + i * columns..]`, their columns to
+/// `out[to + j * rows..]`. Three rounds of shuffles: pairs of rows interleaved, then pairs of pairs, then
+/// the 128-bit halves exchanged.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn transpose_tile_avx(
+    values: &[f32],
+    columns: usize,
+    from: usize,
+    out: &mut [f32],
+    rows: usize,
+    to: usize,
+) {
+    use std::arch::x86_64::*;
+    assert!(from + 7 * columns + 8 <= values.len() && to + 7 * rows + 8 <= out.len());
+    let (src, dst) = (values.as_ptr().add(from), out.as_mut_ptr().add(to));
+    let r: [__m256; 8] = std::array::from_fn(|i| _mm256_loadu_ps(src.add(i * columns)));
+    // a0 b0 a1 b1 | a4 b4 a5 b5 and a2 b2 a3 b3 | a6 b6 a7 b7, for the row pairs (0,1) (2,3) (4,5) (6,7)
+    let low: [__m256; 4] = std::array::from_fn(|p| _mm256_unpacklo_ps(r[2 * p], r[2 * p + 1]));
+    let high: [__m256; 4] = std::array::from_fn(|p| _mm256_unpackhi_ps(r[2 * p], r[2 * p + 1]));
+    // Columns 0, 1, 2, 3 (| 4, 5, 6, 7) of rows 0-3 and of rows 4-7.
+    let quads = [
+        _mm256_shuffle_ps::<0x44>(low[0], low[1]),
+        _mm256_shuffle_ps::<0xEE>(low[0], low[1]),
+        _mm256_shuffle_ps::<0x44>(high[0], high[1]),
+        _mm256_shuffle_ps::<0xEE>(high[0], high[1]),
+        _mm256_shuffle_ps::<0x44>(low[2], low[3]),
+        _mm256_shuffle_ps::<0xEE>(low[2], low[3]),
+        _mm256_shuffle_ps::<0x44>(high[2], high[3]),
+        _mm256_shuffle_ps::<0xEE>(high[2], high[3]),
+    ];
+    for j in 0..4 {
+        _mm256_storeu_ps(dst.add(j * rows), _mm256_permute2f128_ps::<0x20>(quads[j], quads[j + 4]));
+        _mm256_storeu_ps(
+            dst.add((j + 4) * rows),
+            _mm256_permute2f128_ps::<0x31>(quads[j], quads[j + 4]),
+        );
+    }
+}
+
 /// Whether an op's own two-way split (its halves on two threads) runs on two threads: the update has two
 /// and is not already inside a split.
 pub(crate) fn update_has_two_threads() -> bool {
@@ -354,6 +501,29 @@ mod tests {
             operands(&mut two, Some(&pool));
             assert!(one.iter().zip(&two).all(|(a, b)| a.to_bits() == b.to_bits()), "{m}x{n}x{k}");
             assert!(one.iter().any(|v| (v - 0.5).abs() > 1e-3), "the product is not trivial");
+        }
+    }
+
+    /// Every value lands at its transposed place, ragged edges included, with the tiles shuffled in AVX
+    /// registers (where the CPU has it) and one value at a time.
+    #[test]
+    fn transpose_into_moves_every_value() {
+        let shapes = [(16, 8), (3, 5), (17, 29), (256, 49), (8, 1)];
+        for (with_avx, (rows, columns)) in
+            [true, false].into_iter().flat_map(|w| shapes.map(|s| (w, s)))
+        {
+            let values: Vec<f32> = (0..rows * columns).map(|i| i as f32).collect();
+            let mut out = vec![-1.0; rows * columns];
+            transpose_in_tiles(&values, (rows, columns), &mut out, with_avx);
+            for r in 0..rows {
+                for c in 0..columns {
+                    assert_eq!(
+                        out[c * rows + r],
+                        values[r * columns + c],
+                        "{rows}x{columns} at {r},{c}"
+                    );
+                }
+            }
         }
     }
 }

@@ -505,7 +505,12 @@ impl StochasticPolicy {
         obs_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<ActingSample> {
-        let outputs = self.outputs(&batch(observations, obs_dim)?)?;
+        self.act_on(&batch(observations, obs_dim)?, rng)
+    }
+
+    /// [`Self::act`] for observations already in a (rows, obs_dim) tensor.
+    pub fn act_on(&self, obs: &Tensor, rng: &mut ChaCha8Rng) -> Result<ActingSample> {
+        let outputs = self.outputs(obs)?;
         self.head.sample(&outputs, self.action_dim, rng)
     }
 
@@ -580,8 +585,12 @@ impl ValueCritic {
 
     /// Values outside the graph, one per row of the flat `observations`.
     pub fn values(&self, observations: &[f32], obs_dim: usize) -> Result<Vec<f32>> {
-        let obs = self.input.select(&batch(observations, obs_dim)?)?;
-        Ok(self.net.apply(&obs, true)?.flatten_all()?.to_vec1()?)
+        self.values_of(&batch(observations, obs_dim)?)
+    }
+
+    /// [`Self::values`] for observations already in a (rows, obs_dim) tensor.
+    pub fn values_of(&self, obs: &Tensor) -> Result<Vec<f32>> {
+        Ok(self.net.apply(&self.input.select(obs)?, true)?.flatten_all()?.to_vec1()?)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -658,16 +667,16 @@ impl ActorCritic {
     /// Samples one action per row of `observations` (one forward pass for all copies), with its
     /// log-probability and the critic's value.
     pub fn act(&self, observations: &[f32], rng: &mut ChaCha8Rng) -> Result<OnPolicyActions> {
-        // Two CNN passes (tens of millions of multiply-adds each) run side by side on the update's two
-        // threads; an MLP's pass is shorter than handing it to another thread.
+        // One copy of the observations for both networks (8 Atari frames are 0.9 MB). Two CNN passes (tens
+        // of millions of multiply-adds each) run side by side on the update's two threads; an MLP's pass is
+        // shorter than handing it to another thread.
+        let obs = batch(observations, self.obs_dim)?;
         let (sample, values) = match &self.policy.net {
             Torso::Cnn(_) => super::side_by_side(
-                || self.policy.act(observations, self.obs_dim, rng),
-                || self.values(observations),
+                || self.policy.act_on(&obs, rng),
+                || self.critic.values_of(&obs),
             ),
-            Torso::Mlp(_) => {
-                (self.policy.act(observations, self.obs_dim, rng), self.values(observations))
-            }
+            Torso::Mlp(_) => (self.policy.act_on(&obs, rng), self.critic.values_of(&obs)),
         };
         let (sample, values) = (sample?, values?);
         Ok(OnPolicyActions { actions: sample.actions, log_probs: sample.log_probs, values })
