@@ -114,46 +114,53 @@ pub struct ConvRelu {
 }
 
 impl ConvRelu {
-    /// Where column `p` of a patch row sits within one filter's weights in PyTorch's (channels, ky, kx)
-    /// layout: the same place for a channels-first input, reordered from (ky, kx, channels) otherwise.
-    fn pytorch_offset(&self, p: usize) -> usize {
+    /// Each filter's weights (a row of PyTorch's (filters, channels x kernel x kernel) matrix) in the patch
+    /// rows' order: as they are for a channels-first input; for a channels-last one, whose patch rows run
+    /// over (ky, kx, channel), each filter's (channels, kernel x kernel) block transposed.
+    fn filters_in_patch_order(&self, w: &[f32]) -> Vec<f32> {
         let ConvShape { channels, kernel, .. } = self.shape;
         match self.input_layout {
-            ImageLayout::ChannelsFirst => p,
-            ImageLayout::ChannelsLast => (p % channels) * kernel * kernel + p / channels,
+            ImageLayout::ChannelsFirst => w.to_vec(),
+            ImageLayout::ChannelsLast => {
+                let patch = self.shape.patch_len();
+                let mut rows = vec![0.0; w.len()];
+                for (filter, row) in w.chunks_exact(patch).zip(rows.chunks_exact_mut(patch)) {
+                    super::transpose_into(filter, (channels, kernel * kernel), row);
+                }
+                rows
+            }
         }
     }
 
     /// The weights as a (patch, filters) matrix, its rows in the patch rows' order. Transposed, so that
-    /// gemm (which computes the forward pass as `out^T = W cols^T`) finds each patch value's filters
-    /// adjacent, the layout its kernel reads, and does not repack the weights per call (BENCHMARKS.md,
-    /// "Atari PPO training speed", run 4).
+    /// gemm (which computes the forward pass as `out^T = W cols^T`) and the in-place kernels find each
+    /// patch value's filters adjacent, and gemm does not repack the weights per call (BENCHMARKS.md,
+    /// "Atari PPO training speed", run 4). Made with tiled transposes: a scattered copy per weight was 4-5%
+    /// of an acting pass.
     fn weight_matrix(&self, w: &[f32]) -> Vec<f32> {
-        let patch = self.shape.patch_len();
-        // The offsets once, not once per filter: their integer divisions, per weight, showed in an acting
-        // pass's profile.
-        let offsets: Vec<usize> = (0..patch).map(|p| self.pytorch_offset(p)).collect();
-        let filters = self.shape.filters;
+        let rows = self.filters_in_patch_order(w);
         let mut matrix = vec![0.0; w.len()];
-        for (f, filter) in w.chunks_exact(patch).enumerate() {
-            for (p, &offset) in offsets.iter().enumerate() {
-                matrix[p * filters + f] = filter[offset];
-            }
-        }
+        super::transpose_into(&rows, (self.shape.filters, self.shape.patch_len()), &mut matrix);
         matrix
     }
 
-    /// A transposed weight gradient (patch x filters, the patch rows' order) in PyTorch's layout.
+    /// A transposed weight gradient (patch x filters, the patch rows' order) in PyTorch's layout: the
+    /// steps of [`Self::weight_matrix`] undone.
     fn weight_gradient(&self, dw_t: &[f32]) -> Vec<f32> {
-        let (patch, filters) = (self.shape.patch_len(), self.shape.filters);
-        let mut dw = vec![0.0; dw_t.len()];
-        for (p, row) in dw_t.chunks_exact(filters).enumerate() {
-            let offset = self.pytorch_offset(p);
-            for (f, &g) in row.iter().enumerate() {
-                dw[f * patch + offset] = g;
+        let ConvShape { channels, kernel, filters, .. } = self.shape;
+        let patch = self.shape.patch_len();
+        let mut rows = vec![0.0; dw_t.len()];
+        super::transpose_into(dw_t, (patch, filters), &mut rows);
+        match self.input_layout {
+            ImageLayout::ChannelsFirst => rows,
+            ImageLayout::ChannelsLast => {
+                let mut dw = vec![0.0; dw_t.len()];
+                for (row, filter) in rows.chunks_exact(patch).zip(dw.chunks_exact_mut(patch)) {
+                    super::transpose_into(row, (kernel * kernel, channels), filter);
+                }
+                dw
             }
         }
-        dw
     }
 
     /// The patch rows of `images` (whole images, one after another) into `cols`.
@@ -251,12 +258,8 @@ impl ConvRelu {
     /// The weights as a (filters x patch) matrix, its columns in the patch rows' order, times the input
     /// scale: what the in-place input gradient multiplies the output gradients by.
     fn weight_rows(&self, w: &[f32]) -> Vec<f32> {
-        let patch = self.shape.patch_len();
-        let offsets: Vec<usize> = (0..patch).map(|p| self.pytorch_offset(p)).collect();
-        let mut rows = Vec::with_capacity(w.len());
-        for filter in w.chunks_exact(patch) {
-            rows.extend(offsets.iter().map(|&offset| self.input_scale * filter[offset]));
-        }
+        let mut rows = self.filters_in_patch_order(w);
+        rows.iter_mut().for_each(|v| *v *= self.input_scale);
         rows
     }
 
