@@ -373,6 +373,8 @@ mod tests {
         }
     }
 
+    /// A few rows through a layer large enough for the few-rows kernel (an acting pass through the Nature
+    /// CNN's hidden layer) give candle's matmul + broadcast add too, for every row count it takes.
     #[test]
     fn a_few_rows_through_a_large_layer_match_candles_own_ops() {
         let device = Device::Cpu;

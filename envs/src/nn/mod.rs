@@ -132,7 +132,7 @@ const SPLIT_SPIN: std::time::Duration = std::time::Duration::from_micros(50);
 /// How long it polls before it sleeps until woken. A sleeping thread is woken tens to hundreds of
 /// microseconds late on this VM: the second thread of a CNN acting pass started 53-363 us late on average
 /// when rayon's pool let it sleep between passes, a tenth of a 2.5 ms pass (BENCHMARKS.md, "Atari PPO
-/// training speed", run 15). Polling costs no core that anything else wants: it yields after the spin.
+/// training speed", runs 15-16). Polling costs no core that anything else wants: it yields after the spin.
 const SPLIT_POLL_BEFORE_SLEEP: std::time::Duration = std::time::Duration::from_millis(1);
 
 /// The value on `receiver`: spun on, then polled with the core yielded, then blocked on. The other half of
