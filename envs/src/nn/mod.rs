@@ -316,7 +316,7 @@ pub(crate) fn matmul_scaled(
 /// `values` (rows x columns, row-major) transposed into `out` (columns x rows), in 8 x 8 tiles: a tile's
 /// 8 rows are read and its 8 columns written as whole 32-byte pieces (with AVX, as 8 vectors shuffled in
 /// registers), where a plain double loop writes each value to another cache line. On the CNN's shapes
-/// (the hidden layer's 256 x 3136; 256 images of 49 x 64): 0.5-1.8 ms a plain loop, 0.2-0.3 ms with AVX.
+/// (the hidden layer's 256 x 3136; 256 images of 49 x 64): 0.5-2.1 ms a plain loop, 0.2-0.3 ms with AVX.
 pub(crate) fn transpose_into(values: &[f32], shape: (usize, usize), out: &mut [f32]) {
     transpose_in_tiles(values, shape, out, true);
 }
