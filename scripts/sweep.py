@@ -33,6 +33,7 @@ import math
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -228,6 +229,9 @@ def prepare_all(spec, build, check=lambda: None, write=True):
 
 
 def sweep_local(spec, jobs, build):
+    # The runs stop on SIGINT even where the shell that started the sweep had it ignored (a script's
+    # background job): so does the sweep, which would otherwise start the next runs once those stopped.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     runs = prepare_all(spec, build)
     todo = [r for r in runs if run_state(r.dir) != "finished"]
     print(f"sweep: {len(runs)} runs in {spec['runs-dir'] / spec['project']}; {len(runs) - len(todo)} finished, {len(todo)} to run, {jobs} at a time", flush=True)
