@@ -49,6 +49,18 @@ fn sweep(args: &[&str]) -> Command {
     command
 }
 
+/// [`sweep`] started with SIGINT ignored, as a script's background job starts its children (an ignored
+/// signal stays ignored across `exec`).
+fn sweep_with_sigint_ignored(args: &[&str]) -> Command {
+    binary("sac", "sac");
+    let mut command = Command::new("bash");
+    command
+        .args(["-c", "trap '' INT; exec \"$0\" \"$@\""])
+        .arg(workspace_root().join("scripts/sweep"));
+    command.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+    command
+}
+
 fn sweep_output(args: &[&str], limit: Duration) -> Output {
     wait_or_kill(sweep(args).spawn().unwrap(), limit)
 }
@@ -133,15 +145,26 @@ fn a_local_sweep_runs_skips_finished_runs_and_reports() {
 }
 
 /// Ctrl-C (SIGINT to the sweep's whole process group, as a terminal sends it) stops every run after its
-/// step, saved; the same command again resumes them to the end.
+/// step, saved, and starts no other; the same command again resumes them to the end. Also where the sweep
+/// was started with SIGINT ignored (the runs stop on it regardless, so the sweep must too).
 #[test]
 fn a_local_sweep_stopped_by_ctrl_c_resumes_when_run_again() {
-    let dir = temp_dir("ctrl-c");
-    let spec = write_spec(&dir, "ctrl-c", 20_000, "");
+    for (name, ignored_at_start) in [("ctrl-c", false), ("ctrl-c-ignored", true)] {
+        stop_with_ctrl_c_and_resume(name, ignored_at_start);
+    }
+}
+
+fn stop_with_ctrl_c_and_resume(name: &str, ignored_at_start: bool) {
+    let dir = temp_dir(name);
+    let spec = write_spec(&dir, name, 20_000, "");
     let spec = spec.to_str().unwrap();
-    let child =
-        sweep(&["local", spec, "--jobs", "2", "--no-build"]).process_group(0).spawn().unwrap();
-    let project = dir.join("runs/ctrl-c");
+    let args = ["local", spec, "--jobs", "2", "--no-build"];
+    let mut command = match ignored_at_start {
+        true => sweep_with_sigint_ignored(&args),
+        false => sweep(&args),
+    };
+    let child = command.process_group(0).spawn().unwrap();
+    let project = dir.join("runs").join(name);
     let first = project.join("learning-rate=0.0003/seed-1/models/latest/training_state.json");
     let started = Instant::now();
     while !first.exists() {
@@ -153,6 +176,11 @@ fn a_local_sweep_stopped_by_ctrl_c_resumes_when_run_again() {
     let output = wait_or_kill(child, Duration::from_secs(60));
     assert_eq!(output.status.code(), Some(1), "{}", text(&output));
     assert!(text(&output).contains("2 run(s) stopped, saved"), "{}", text(&output));
+    assert!(
+        !text(&output).contains("learning-rate=0.001"),
+        "no run started after Ctrl-C: {}",
+        text(&output)
+    );
     let log =
         std::fs::read_to_string(project.join("learning-rate=0.0003/seed-1/sweep.log")).unwrap();
     assert!(log.contains("stopped: SIGINT at step"), "{log}");
