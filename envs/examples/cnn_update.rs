@@ -12,7 +12,7 @@
 
 use candle_core::Tensor;
 use envs::nn::cnn::NATURE_CNN_CONVS;
-use envs::nn::{batch, side_by_side, ActorCritic};
+use envs::nn::{batch, pixel_batch, side_by_side, ActorCritic};
 use envs::ObservationIndices;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -40,8 +40,8 @@ fn main() -> anyhow::Result<()> {
         (2.5e-4, 0.5),
         &mut rng,
     )?;
-    let frames: Vec<f32> =
-        (0..minibatch * obs_dim).map(|_| rng.random_range(0..256) as f32).collect();
+    // Frames as the rollout buffer keeps them, one byte per pixel.
+    let frames: Vec<u8> = (0..minibatch * obs_dim).map(|_| rng.random_range(0..=255)).collect();
     let taken: Vec<f32> = (0..minibatch)
         .flat_map(|i| (0..actions).map(move |a| f32::from(u8::from(a == i % actions))))
         .collect();
@@ -49,7 +49,7 @@ fn main() -> anyhow::Result<()> {
 
     // As ppo's update: the policy's and the critic's steps side by side on the update's two threads.
     let minibatch_step = |agent: &mut ActorCritic| -> anyhow::Result<()> {
-        let obs = batch(&frames, obs_dim)?;
+        let obs = pixel_batch(&frames, obs_dim)?;
         let (policy, policy_optimizer) = (&agent.policy, &mut agent.policy_optimizer);
         let (critic, critic_optimizer) = (&agent.critic, &mut agent.critic_optimizer);
         let (policy_step, critic_step) = side_by_side(
@@ -70,10 +70,11 @@ fn main() -> anyhow::Result<()> {
         policy_step?;
         critic_step
     };
-    let acting_frames = &frames[..8 * obs_dim];
+    // Acting reads the env's observations, f32 values.
+    let acting_frames: Vec<f32> = frames[..8 * obs_dim].iter().map(|&p| f32::from(p)).collect();
     for _ in 0..2 {
         minibatch_step(&mut agent)?;
-        agent.act(acting_frames, &mut rng)?;
+        agent.act(&acting_frames, &mut rng)?;
     }
     let started = Instant::now();
     for _ in 0..steps {
@@ -82,7 +83,7 @@ fn main() -> anyhow::Result<()> {
     let step_seconds = started.elapsed().as_secs_f64() / steps as f64;
     let started = Instant::now();
     for _ in 0..acting_passes {
-        agent.act(acting_frames, &mut rng)?;
+        agent.act(&acting_frames, &mut rng)?;
     }
     let acting_seconds = started.elapsed().as_secs_f64() / acting_passes as f64;
     let (forward, backward) = nature_cnn_flop_per_image(image, actions);

@@ -24,14 +24,14 @@ pub struct ReplayBuffer {
     next: usize,
 }
 
-/// Stored observations: `f32` values, or bytes for image pixels.
-enum Observations {
+/// Stored observations: `f32` values, or bytes for image pixels (also the rollout buffer's).
+pub(crate) enum Observations {
     Floats(Vec<f32>),
     Bytes(Vec<u8>),
 }
 
 impl Observations {
-    fn write(&mut self, at: usize, values: &[f32]) {
+    pub(crate) fn write(&mut self, at: usize, values: &[f32]) {
         match self {
             Observations::Floats(stored) => stored[at..at + values.len()].copy_from_slice(values),
             // Pixels are whole numbers in 0..=255: the cast is exact.
@@ -42,7 +42,7 @@ impl Observations {
         }
     }
 
-    fn append_to(&self, range: std::ops::Range<usize>, out: &mut Vec<f32>) {
+    pub(crate) fn append_to(&self, range: std::ops::Range<usize>, out: &mut Vec<f32>) {
         match self {
             Observations::Floats(stored) => out.extend_from_slice(&stored[range]),
             Observations::Bytes(stored) => out.extend(stored[range].iter().map(|&b| f32::from(b))),

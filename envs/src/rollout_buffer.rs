@@ -1,5 +1,9 @@
 //! The on-policy rollout of PPO and ESPO: `nr_steps` vector steps of `nr_envs` copies, the advantages and
-//! returns computed from it by GAE, and minibatches gathered from it.
+//! returns computed from it by GAE, and minibatches gathered from it. Image observations are kept as bytes
+//! (pixels are whole numbers in 0..=255) and gathered as bytes: a quarter of the memory, and the Nature CNN
+//! reads a minibatch of them at a quarter of the memory traffic of `f32` values.
+
+use crate::replay_buffer::Observations;
 
 /// Transitions stored step-major: row `t * nr_envs + i` is copy `i` at step `t`.
 pub struct RolloutBuffer {
@@ -8,7 +12,7 @@ pub struct RolloutBuffer {
     pub obs_dim: usize,
     /// Width of a stored action: the action's dimensions, or 1 (the index) for discrete actions.
     pub action_width: usize,
-    pub observations: Vec<f32>,
+    observations: Observations,
     pub actions: Vec<f32>,
     pub log_probs: Vec<f32>,
     pub rewards: Vec<f32>,
@@ -25,13 +29,33 @@ pub struct RolloutBuffer {
 
 impl RolloutBuffer {
     pub fn new(nr_steps: usize, nr_envs: usize, obs_dim: usize, action_width: usize) -> Self {
+        let floats = Observations::Floats(vec![0.0; nr_steps * nr_envs * obs_dim]);
+        RolloutBuffer::with_observations((nr_steps, nr_envs), (obs_dim, floats), action_width)
+    }
+
+    /// A rollout whose observations are image pixels (whole numbers in 0..=255), stored as bytes.
+    pub fn for_pixels(
+        nr_steps: usize,
+        nr_envs: usize,
+        obs_dim: usize,
+        action_width: usize,
+    ) -> Self {
+        let bytes = Observations::Bytes(vec![0; nr_steps * nr_envs * obs_dim]);
+        RolloutBuffer::with_observations((nr_steps, nr_envs), (obs_dim, bytes), action_width)
+    }
+
+    fn with_observations(
+        (nr_steps, nr_envs): (usize, usize),
+        (obs_dim, observations): (usize, Observations),
+        action_width: usize,
+    ) -> Self {
         let n = nr_steps * nr_envs;
         RolloutBuffer {
             nr_steps,
             nr_envs,
             obs_dim,
             action_width,
-            observations: vec![0.0; n * obs_dim],
+            observations,
             actions: vec![0.0; n * action_width],
             log_probs: vec![0.0; n],
             rewards: vec![0.0; n],
@@ -58,8 +82,7 @@ impl RolloutBuffer {
         values: &[f32],
     ) {
         let (t, n) = (self.len, self.nr_envs);
-        self.observations[t * n * self.obs_dim..(t + 1) * n * self.obs_dim]
-            .copy_from_slice(observations);
+        self.observations.write(t * n * self.obs_dim, observations);
         self.actions[t * n * self.action_width..(t + 1) * n * self.action_width]
             .copy_from_slice(actions);
         self.log_probs[t * n..(t + 1) * n].copy_from_slice(log_probs);
@@ -110,7 +133,8 @@ impl RolloutBuffer {
         self.len = 0;
     }
 
-    /// Gathers the transitions at `indices` into `minibatch`: actions as stored, or (with `one_hot` = the
+    /// Gathers the transitions at `indices` into `minibatch`: observations as stored (`f32` values, or
+    /// bytes into `minibatch.pixels`), actions as stored, or (with `one_hot` = the
     /// number of discrete actions) as one-hot rows of the chosen ones; advantages normalised to mean 0 and
     /// standard deviation 1 over the minibatch, as RL-X and SB3 do.
     pub fn gather(
@@ -122,9 +146,13 @@ impl RolloutBuffer {
         let (obs_dim, width) = (self.obs_dim, self.action_width);
         minibatch.clear();
         for k in indices {
-            minibatch
-                .observations
-                .extend_from_slice(&self.observations[k * obs_dim..(k + 1) * obs_dim]);
+            let row = k * obs_dim..(k + 1) * obs_dim;
+            match &self.observations {
+                Observations::Floats(stored) => {
+                    minibatch.observations.extend_from_slice(&stored[row])
+                }
+                Observations::Bytes(stored) => minibatch.pixels.extend_from_slice(&stored[row]),
+            }
             match one_hot {
                 Some(n) => {
                     // The chosen action's one-hot row, written in place.
@@ -147,7 +175,10 @@ impl RolloutBuffer {
 /// One minibatch of a rollout, in flat arrays reused from one minibatch to the next.
 #[derive(Default)]
 pub struct Minibatch {
+    /// Observations of vector envs (empty for image envs).
     pub observations: Vec<f32>,
+    /// Observations of image envs, one byte per pixel (empty for vector envs).
+    pub pixels: Vec<u8>,
     pub actions: Vec<f32>,
     pub old_log_probs: Vec<f32>,
     /// Normalised over the minibatch.
@@ -158,6 +189,7 @@ pub struct Minibatch {
 impl Minibatch {
     fn clear(&mut self) {
         self.observations.clear();
+        self.pixels.clear();
         self.actions.clear();
         self.old_log_probs.clear();
         self.advantages.clear();
@@ -170,6 +202,14 @@ impl Minibatch {
 
     pub fn is_empty(&self) -> bool {
         self.returns.is_empty()
+    }
+
+    /// The observations as one row each: a u8 tensor of pixels for image envs, else f32 values.
+    pub fn observation_batch(&self, obs_dim: usize) -> candle_core::Result<candle_core::Tensor> {
+        match self.pixels.is_empty() {
+            true => crate::nn::batch(&self.observations, obs_dim),
+            false => crate::nn::pixel_batch(&self.pixels, obs_dim),
+        }
     }
 }
 
@@ -253,5 +293,34 @@ mod tests {
         );
         assert!((explained_variance(&[1.0, 2.0], &[1.0, 2.0]) - 1.0).abs() < 1e-12);
         assert!(explained_variance(&[0.0, 0.0], &[1.0, 1.0]).is_nan());
+    }
+
+    /// Image observations are stored and gathered as bytes, and batched as a u8 tensor of the same values;
+    /// vector observations as f32 values.
+    #[test]
+    fn pixels_are_gathered_as_bytes() {
+        let (nr_envs, obs_dim) = (2, 3);
+        let mut buffer = RolloutBuffer::for_pixels(2, nr_envs, obs_dim, 1);
+        for t in 0..2 {
+            let frames: Vec<f32> =
+                (0..nr_envs * obs_dim).map(|i| (t * 100 + i * 31) as f32).collect();
+            buffer.push_inputs(&frames, &[0.0, 1.0], &[0.0, 0.0], &[0.0, 0.0]);
+            buffer.push_outcome(&[0.0, 0.0], &[false, false], &[false, false]);
+        }
+        let mut minibatch = Minibatch::default();
+        buffer.gather([3, 0], None, &mut minibatch);
+        assert!(minibatch.observations.is_empty());
+        assert_eq!(minibatch.pixels, [193, 224, 255, 0, 31, 62]);
+        let batch = minibatch.observation_batch(obs_dim).unwrap();
+        assert_eq!(batch.dtype(), candle_core::DType::U8);
+        assert_eq!(batch.to_vec2::<u8>().unwrap(), [[193, 224, 255], [0, 31, 62]]);
+
+        let mut vectors = RolloutBuffer::new(1, 1, 2, 1);
+        vectors.push_inputs(&[0.5, 300.0], &[0.0], &[0.0], &[0.0]);
+        vectors.push_outcome(&[0.0], &[false], &[false]);
+        vectors.gather([0], None, &mut minibatch);
+        assert!(minibatch.pixels.is_empty());
+        let batch = minibatch.observation_batch(2).unwrap();
+        assert_eq!(batch.to_vec2::<f32>().unwrap(), [[0.5, 300.0]]);
     }
 }

@@ -77,7 +77,7 @@ pub fn update(
         let indices = rand::seq::index::sample(rng, total, minibatch_size);
         buffer.gather(indices.iter(), one_hot, &mut minibatch);
         let n = minibatch.len();
-        let obs = batch(&minibatch.observations, agent.obs_dim())?;
+        let obs = minibatch.observation_batch(agent.obs_dim())?;
         let actions = batch(&minibatch.actions, minibatch.actions.len() / n)?;
         let old_log_probs = Tensor::from_slice(&minibatch.old_log_probs, n, obs.device())?;
         let advantages = Tensor::from_slice(&minibatch.advantages, n, obs.device())?;

@@ -99,7 +99,7 @@ pub fn update(
         for indices in order.chunks_exact(hp.minibatch_size as usize) {
             buffer.gather(indices.iter().copied(), one_hot, &mut minibatch);
             let n = minibatch.len();
-            let obs = batch(&minibatch.observations, obs_dim)?;
+            let obs = minibatch.observation_batch(obs_dim)?;
             let actions = batch(&minibatch.actions, minibatch.actions.len() / n)?;
             let old_log_probs = Tensor::from_slice(&minibatch.old_log_probs, n, obs.device())?;
             let advantages = Tensor::from_slice(&minibatch.advantages, n, obs.device())?;

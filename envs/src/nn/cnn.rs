@@ -100,7 +100,7 @@ impl NatureCnn {
         })
     }
 
-    /// Rows of flat (channels x height x width) frames to outputs.
+    /// Rows of flat (channels x height x width) frames, `f32` values or `u8` pixels, to outputs.
     pub fn apply(&self, x: &Tensor, frozen: bool) -> candle_core::Result<Tensor> {
         self.output.apply(&self.features(x, frozen)?, frozen)
     }

@@ -17,8 +17,9 @@
 //! agree with the im2col path (which other shapes and CPUs take) to rounding.
 //!
 //! Activations are channels-last (each position's channels adjacent), so a patch row is `kernel` contiguous
-//! copies of `kernel x channels` values; the first layer reads the env's channels-first frames, and `scale`
-//! folds the frames' /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
+//! copies of `kernel x channels` values; the first layer reads the env's channels-first frames (`f32`
+//! values, or the rollout's `u8` pixels, widened a frame stack at a time), and `scale` folds the frames'
+//! /255 into the gemm. Weights keep PyTorch's (filters, channels, kernel, kernel) layout
 //! (checkpoints, orthogonal init); each call reorders them (tens of thousands of values) into the patch
 //! rows' order, transposed. The last layer can hand its output on channels-first, the order in which the
 //! linear layer after it expects PyTorch's flattened images. A batch's images split into two halves, each
@@ -26,7 +27,7 @@
 //! so one thread gives the same bits as two.
 
 use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
-use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor};
 
 #[cfg(target_arch = "x86_64")]
 mod channels_last;
@@ -111,6 +112,78 @@ pub struct ConvRelu {
     /// linear layer reads in PyTorch's flatten order (transposed here, in a plain loop over a few thousand
     /// values an image, where candle's strided copy took 3% of an acting pass).
     pub output_layout: ImageLayout,
+}
+
+/// A batch of flat input images: `f32` values, or raw frames of `u8` pixels (Atari's), which the first
+/// layer reads at a quarter of the memory traffic and widens to `f32` a few images at a time, in a buffer
+/// small enough to stay in the core's cache (BENCHMARKS.md, "Atari PPO training speed", run 17).
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Images<'a> {
+    Floats(&'a [f32]),
+    Pixels(&'a [u8]),
+}
+
+impl<'a> Images<'a> {
+    fn len(&self) -> usize {
+        match self {
+            Images::Floats(values) => values.len(),
+            Images::Pixels(pixels) => pixels.len(),
+        }
+    }
+
+    fn split_at(&self, at: usize) -> (Images<'a>, Images<'a>) {
+        match *self {
+            Images::Floats(values) => {
+                let (first, second) = values.split_at(at);
+                (Images::Floats(first), Images::Floats(second))
+            }
+            Images::Pixels(pixels) => {
+                let (first, second) = pixels.split_at(at);
+                (Images::Pixels(first), Images::Pixels(second))
+            }
+        }
+    }
+}
+
+/// Images per widened group of pixels: one at a time where the patches are read in place (a 4x84x84
+/// frame stack is 113 KB as `f32`), a gemm chunk's worth on the im2col path.
+fn pixel_group(layer: &ConvRelu) -> usize {
+    match layer.reads_patches_in_place() {
+        true => 1,
+        false => layer.shape.chunk_images(),
+    }
+}
+
+/// `out = pixels as f32`. AVX-512 where the CPU has it: the compiler's baseline (SSE2) takes 4x as many
+/// instructions for the widening.
+fn widen(pixels: &[u8], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn widen_avx512(pixels: &[u8], out: &mut [f32]) {
+            out.iter_mut().zip(pixels).for_each(|(o, &p)| *o = f32::from(p));
+        }
+        // SAFETY: AVX-512F is present.
+        return unsafe { widen_avx512(pixels, out) };
+    }
+    out.iter_mut().zip(pixels).for_each(|(o, &p)| *o = f32::from(p));
+}
+
+/// Runs `f` on `images` as `f32` values: floats as they are, in one call; pixels widened `group` images
+/// at a time into this thread's scratch buffer, with the index of each group's first image.
+fn as_floats(images: Images<'_>, image_len: usize, group: usize, mut f: impl FnMut(usize, &[f32])) {
+    match images {
+        Images::Floats(values) => f(0, values),
+        Images::Pixels(pixels) => {
+            let mut widened = scratch(2, group * image_len);
+            for (index, group_pixels) in pixels.chunks(group * image_len).enumerate() {
+                let widened = &mut widened[..group_pixels.len()];
+                widen(group_pixels, widened);
+                f(index * group, widened);
+            }
+            give_back(2, widened);
+        }
+    }
 }
 
 impl ConvRelu {
@@ -309,8 +382,8 @@ impl ConvRelu {
         give_back(0, cols);
     }
 
-    /// The backward pass over whole images: adds their transposed weight gradient (patch x filters) to
-    /// `dw_t` and their bias gradient to `db`, and writes their input gradients to `dimages` when it is
+    /// The backward pass over whole images: adds their transposed weight gradient (patch x filters),
+    /// not yet multiplied by the input scale, to `dw_t` and their bias gradient to `db`, and writes their input gradients to `dimages` when it is
     /// given. `dz` is the ReLU-masked output gradient.
     fn backward_images(
         &self,
@@ -330,16 +403,14 @@ impl ConvRelu {
             for row in dz.chunks_exact(filters) {
                 db.iter_mut().zip(row).for_each(|(sum, g)| *sum += g);
             }
-            let mut unscaled = vec![0.0; dw_t.len()];
             match self.input_layout {
                 ImageLayout::ChannelsFirst => {
-                    frames::weight_gradient(&self.shape, images, dz, &mut unscaled)
+                    frames::weight_gradient(&self.shape, images, dz, dw_t)
                 }
                 ImageLayout::ChannelsLast => {
-                    channels_last::weight_gradient(&self.shape, images, dz, &mut unscaled)
+                    channels_last::weight_gradient(&self.shape, images, dz, dw_t)
                 }
             }
-            dw_t.iter_mut().zip(&unscaled).for_each(|(sum, g)| *sum += self.input_scale * g);
             if let (Some(dimages), Some(rows)) = (dimages, weight_rows) {
                 channels_last::input_gradient(&self.shape, dz, rows, dimages);
             }
@@ -360,13 +431,13 @@ impl ConvRelu {
             }
             let cols = &mut cols[..rows * patch];
             self.im2col(chunk_images, cols);
-            // dW^T (patch x filters) += scale * cols^T (patch x rows) dz (rows x filters): gemm runs this
+            // dW^T (patch x filters) += cols^T (patch x rows) dz (rows x filters): gemm runs this
             // orientation 1.3-2x faster than dW (filters x patch) itself (tall, narrow outputs suit it).
             super::matmul_scaled(
                 (patch, filters, rows),
                 dw_t,
                 true,
-                self.input_scale,
+                1.0,
                 cols,
                 (1, patch as isize),
                 chunk_dz,
@@ -397,9 +468,9 @@ impl ConvRelu {
 }
 
 thread_local! {
-    /// Each thread's patch matrices (index 0) and their gradients (1), kept between calls: allocating and
+    /// Each thread's patch matrices (index 0), their gradients (1) and widened pixels (2), kept between calls: allocating and
     /// freeing megabytes per layer cost page faults and, with two threads, a TLB shootdown per free.
-    static SCRATCH: [std::cell::Cell<Vec<f32>>; 2] = const { [std::cell::Cell::new(Vec::new()), std::cell::Cell::new(Vec::new())] };
+    static SCRATCH: [std::cell::Cell<Vec<f32>>; 3] = const { [std::cell::Cell::new(Vec::new()), std::cell::Cell::new(Vec::new()), std::cell::Cell::new(Vec::new())] };
 }
 
 /// This thread's scratch buffer `which`, at least `len` values long (contents unspecified).
@@ -446,6 +517,15 @@ fn transposed(values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
     out
 }
 
+/// The contiguous values of an op's input images: `f32` values, or `u8` pixels.
+fn images_of<'a>(op: &str, x: &'a CpuStorage, layout: &Layout) -> candle_core::Result<Images<'a>> {
+    match (x, layout.contiguous_offsets()) {
+        (CpuStorage::F32(values), Some((start, end))) => Ok(Images::Floats(&values[start..end])),
+        (CpuStorage::U8(pixels), Some((start, end))) => Ok(Images::Pixels(&pixels[start..end])),
+        _ => candle_core::bail!("{op}: needs contiguous f32 images or u8 pixels"),
+    }
+}
+
 /// Where a batch of `images` images splits into the two halves that may run on two threads.
 fn halves(images: usize) -> usize {
     images.div_ceil(2)
@@ -467,12 +547,13 @@ impl ConvRelu {
     /// The forward pass of `images` flat images, on two threads when `parallel`.
     pub(crate) fn forward(
         &self,
-        x: &[f32],
+        x: Images<'_>,
         weight: &[f32],
         bias: &[f32],
         parallel: bool,
     ) -> Vec<f32> {
-        let images = x.len() / self.shape.input_len();
+        let (input_len, output_len) = (self.shape.input_len(), self.shape.output_len());
+        let images = x.len() / input_len;
         let mut weights = self.weight_matrix(weight);
         if self.reads_patches_in_place() {
             weights.iter_mut().for_each(|w| *w *= self.input_scale);
@@ -482,11 +563,13 @@ impl ConvRelu {
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
         let (y_first, y_second) = y.split_at_mut(split * self.shape.output_len());
         let weights = &weights;
-        both(
-            parallel && images > 1,
-            || self.forward_images(x_first, weights, bias, y_first),
-            || self.forward_images(x_second, weights, bias, y_second),
-        );
+        let half = |x: Images<'_>, y: &mut [f32]| {
+            as_floats(x, input_len, pixel_group(self), |first, x| {
+                let y = &mut y[first * output_len..][..x.len() / input_len * output_len];
+                self.forward_images(x, weights, bias, y)
+            })
+        };
+        both(parallel && images > 1, || half(x_first, y_first), || half(x_second, y_second));
         match self.output_layout {
             ImageLayout::ChannelsLast => y,
             ImageLayout::ChannelsFirst => {
@@ -495,15 +578,17 @@ impl ConvRelu {
         }
     }
 
-    /// Input, weight and bias gradients (the input's only when `input_gradient`), on two threads when
-    /// `parallel`. `y` is the forward pass's output, `dy` its gradient.
+    /// Input, weight and bias gradients (the input's only when `input_gradient`, which pixels never
+    /// have), on two threads when `parallel`. `y` is the forward pass's output, `dy` its gradient.
     pub(crate) fn backward(
         &self,
-        (x, weight, y, dy): (&[f32], &[f32], &[f32], &[f32]),
+        (x, weight, y, dy): (Images<'_>, &[f32], &[f32], &[f32]),
         input_gradient: bool,
         parallel: bool,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-        let images = x.len() / self.shape.input_len();
+        let (input_len, output_len) = (self.shape.input_len(), self.shape.output_len());
+        let images = x.len() / input_len;
+        let input_gradient = input_gradient && matches!(x, Images::Floats(_));
         let filters = self.shape.filters;
         let weights = self.weight_matrix(weight);
         let mut dz: Vec<f32> =
@@ -528,9 +613,14 @@ impl ConvRelu {
             && self.input_layout == ImageLayout::ChannelsLast)
             .then(|| self.weight_rows(weight));
         let weights = (weights.as_slice(), weight_rows.as_deref());
-        let half = |x: &[f32], dz: &[f32], dx: Option<&mut [f32]>| {
+        let half = |x: Images<'_>, dz: &[f32], mut dx: Option<&mut [f32]>| {
             let (mut dw, mut db) = (vec![0.0; weights.0.len()], vec![0.0; filters]);
-            self.backward_images(x, weights, dz, (&mut dw, &mut db), dx);
+            as_floats(x, input_len, pixel_group(self), |first, x| {
+                let group = x.len() / input_len;
+                let dz = &dz[first * output_len..][..group * output_len];
+                let dx = dx.as_deref_mut().map(|dx| &mut dx[first * input_len..][..x.len()]);
+                self.backward_images(x, weights, dz, (&mut dw, &mut db), dx);
+            });
             (dw, db)
         };
         let ((mut dw, mut db), (dw_second, db_second)) = both(
@@ -538,7 +628,9 @@ impl ConvRelu {
             || half(x_first, dz_first, dx_first),
             || half(x_second, dz_second, dx_second),
         );
-        dw.iter_mut().zip(&dw_second).for_each(|(a, b)| *a += b);
+        // The input scale, left out of the sums, multiplies them once here.
+        let scale = self.input_scale;
+        dw.iter_mut().zip(&dw_second).for_each(|(a, b)| *a = scale * (*a + b));
         db.iter_mut().zip(&db_second).for_each(|(a, b)| *a += b);
         (dx, self.weight_gradient(&dw), db)
     }
@@ -574,8 +666,8 @@ impl CustomOp3 for ConvRelu {
                 self.shape
             );
         }
-        let (x, w, b) = (f32_slice(op, x, xl)?, f32_slice(op, w, wl)?, f32_slice(op, b, bl)?);
-        let y = self.forward(x, w, b, update_has_two_threads());
+        let (w, b) = (f32_slice(op, w, wl)?, f32_slice(op, b, bl)?);
+        let y = self.forward(images_of(op, x, xl)?, w, b, update_has_two_threads());
         Ok((CpuStorage::F32(y), Shape::from((images, self.shape.output_len()))))
     }
 
@@ -592,7 +684,13 @@ impl CustomOp3 for ConvRelu {
         if !x_track && !w_track {
             return Ok((None, None, None));
         }
-        let (dx, dw, db) = with_f32(op, x, |x_data| {
+        let x = x.contiguous()?;
+        let (x_storage, x_layout) = x.storage_and_layout();
+        let Storage::Cpu(x_storage) = &*x_storage else {
+            candle_core::bail!("{op} runs on the CPU only")
+        };
+        let x_data = images_of(op, x_storage, x_layout)?;
+        let (dx, dw, db) = {
             with_f32(op, w, |w_data| {
                 with_f32(op, y, |y_data| {
                     with_f32(op, dy, |dy_data| {
@@ -604,7 +702,7 @@ impl CustomOp3 for ConvRelu {
                     })
                 })
             })
-        })?;
+        }?;
         let dx = dx.map(|dx| Tensor::from_vec(dx, x.shape(), x.device())).transpose()?;
         let (dw, db) = match w_track {
             true => (
@@ -843,20 +941,73 @@ mod tests {
                 input_scale: 1.0,
                 output_layout: ImageLayout::ChannelsFirst,
             };
-            let x = values(images * s.input_len(), 0.1);
+            let inputs = values(images * s.input_len(), 0.1);
+            let x = Images::Floats(&inputs);
             let w: Vec<f32> =
                 values(s.filters * s.patch_len(), 0.03).iter().map(|v| v.sin()).collect();
             let b = vec![0.01; s.filters];
-            let (one, two) = (op.forward(&x, &w, &b, false), op.forward(&x, &w, &b, true));
+            let (one, two) = (op.forward(x, &w, &b, false), op.forward(x, &w, &b, true));
             assert_eq!(one, two);
             let dy: Vec<f32> = (0..one.len()).map(|i| (i as f32 * 0.37).cos()).collect();
             // With and without the input's gradient (the first layer's weight gradient has its own path).
             for input_gradient in [true, false] {
-                let one = op.backward((&x, &w, &one, &dy), input_gradient, false);
-                let two = op.backward((&x, &w, &two, &dy), input_gradient, true);
+                let one = op.backward((x, &w, &one, &dy), input_gradient, false);
+                let two = op.backward((x, &w, &two, &dy), input_gradient, true);
                 assert_eq!(one, two, "{s:?}");
                 assert!(one.1.iter().any(|&g| g != 0.0));
             }
+        }
+    }
+
+    /// Frames given as `u8` pixels give the same bits as the same frames given as `f32` values: outputs
+    /// and weight and bias gradients, on the in-place kernels and through im2col, on one thread and two;
+    /// pixels never get a gradient of their own.
+    #[test]
+    fn pixels_give_the_same_bits_as_their_float_values() {
+        for (s, images) in cases() {
+            let pixels: Vec<u8> =
+                (0..images * s.input_len()).map(|i| (i * 37 % 256) as u8).collect();
+            let floats: Vec<f32> = pixels.iter().map(|&p| f32::from(p)).collect();
+            let device = &Device::Cpu;
+            let weight = Var::from_tensor(&tensor(
+                s.filters * s.patch_len(),
+                0.05,
+                1.3,
+                &[s.filters, s.channels, s.kernel, s.kernel],
+            ))
+            .unwrap();
+            let bias =
+                Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
+            let op = ConvRelu {
+                shape: s,
+                input_layout: ImageLayout::ChannelsFirst,
+                input_scale: 1.0 / 255.0,
+                output_layout: ImageLayout::ChannelsLast,
+            };
+            let x_pixels = Tensor::from_vec(pixels, (images, s.input_len()), device).unwrap();
+            let x_floats = Tensor::from_vec(floats, (images, s.input_len()), device).unwrap();
+            let probe = tensor(images * s.output_len(), 0.01, 2.1, &[images, s.output_len()]);
+            let run = |x: &Tensor| {
+                let y = x.apply_op3(weight.as_tensor(), bias.as_tensor(), op).unwrap();
+                let grads = (&y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+                assert!(grads.get(x).is_none());
+                let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                [bits(&y), bits(grads.get(&weight).unwrap()), bits(grads.get(&bias).unwrap())]
+            };
+            let from_floats = run(&x_floats);
+            assert!(from_floats[0].iter().any(|&v| v > 0.0), "{s:?}: some outputs pass the ReLU");
+            assert_eq!(run(&x_pixels), from_floats, "{s:?}");
+            let one_thread = {
+                let values = x_pixels.flatten_all().unwrap().to_vec1::<u8>().unwrap();
+                let w = weight.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let b = bias.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let y = op.forward(Images::Pixels(&values), &w, &b, false);
+                let dy = probe.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let (dx, dw, db) = op.backward((Images::Pixels(&values), &w, &y, &dy), true, false);
+                assert!(dx.is_none());
+                [y, dw, db]
+            };
+            assert_eq!(one_thread, from_floats, "{s:?} on one thread");
         }
     }
 

@@ -232,6 +232,12 @@ pub fn batch(values: &[f32], cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_slice(values, (values.len() / cols.max(1), cols), &Device::Cpu)
 }
 
+/// A (rows, cols) u8 tensor of image frames' pixels, one frame stack per row: what the Nature CNN reads
+/// fastest (a quarter of the bytes of `f32` values; [`cnn::NatureCnn::features`]).
+pub fn pixel_batch(pixels: &[u8], cols: usize) -> candle_core::Result<Tensor> {
+    Tensor::from_slice(pixels, (pixels.len() / cols.max(1), cols), &Device::Cpu)
+}
+
 /// A (rows, cols) tensor of standard normal noise, drawn from the run's seeded generator (candle's own
 /// CPU generator cannot be seeded).
 pub fn standard_normal(

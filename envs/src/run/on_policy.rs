@@ -137,14 +137,20 @@ impl OnPolicyEnv {
             self.vec_env.nr_envs(),
             self.action_space.width(),
         );
-        // Observations, actions and nine per-step columns (log-probs, values, rewards, advantages, ...).
-        let bytes = nr_steps * nr_envs as u64 * (obs_dim + width + 9) as u64 * 4;
+        // Observations (a byte per pixel for images), actions and nine per-step columns (log-probs,
+        // values, rewards, advantages, ...).
+        let pixels = matches!(self.spec.observation_space, Space::Image { .. });
+        let observation_bytes = if pixels { obs_dim } else { obs_dim * 4 };
+        let bytes = nr_steps * nr_envs as u64 * (observation_bytes + (width + 9) * 4) as u64;
         crate::memory::reserve(
             &format!("the rollout buffer (--nr-steps {nr_steps} x --nr-envs {nr_envs} of {obs_dim} observations)"),
             bytes,
             "lower --nr-steps or --nr-envs",
         )?;
-        Ok(RolloutBuffer::new(nr_steps as usize, nr_envs, obs_dim, width))
+        Ok(match pixels {
+            true => RolloutBuffer::for_pixels(nr_steps as usize, nr_envs, obs_dim, width),
+            false => RolloutBuffer::new(nr_steps as usize, nr_envs, obs_dim, width),
+        })
     }
 
     /// Fills `buffer` with a rollout: each vector step, `act` chooses for every copy's observation (one
