@@ -1,8 +1,9 @@
 //! PPO's Atari update on the Nature CNN, timed without an env: the rlx-rs side of
 //! `scripts/bench_torch_cnn.py` (same shapes, same steps). A policy and a critic torso (4 actions), each
-//! with Adam behind global-norm clipping, on minibatches of 256 random 4x84x84 frames: one minibatch step is
-//! a policy loss through the categorical head and a value loss, each minimised, side by side as in ppo. Acting is one sampled
-//! action and one value for 8 frames. Prints JSON: seconds per minibatch step and per acting pass, the
+//! with Adam behind global-norm clipping, on minibatches of 256 random 4x84x84 frames (bytes, as ppo's
+//! rollout buffer keeps them): one minibatch step is a policy loss through the categorical head and a value
+//! loss, each minimised, side by side as in ppo. Acting is one sampled action and one value for 8 frames
+//! (`f32` values, as the env hands them on). Prints JSON: seconds per minibatch step and per acting pass, the
 //! arithmetic of each (GFLOP, counted from the layers' shapes) and what gemm multiplies per second on this
 //! machine's `THREADS` cores at once, measured right after: a step can take no less than its GFLOP at that
 //! rate (the "gemm floor"; its kernels run near the cores' FP32 peak, BENCHMARKS.md "Atari PPO training

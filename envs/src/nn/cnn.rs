@@ -219,8 +219,12 @@ mod tests {
         }
         let pixels: Vec<f32> =
             (0..2 * 4 * 44 * 52).map(|_| rng.random_range(0..256) as f32).collect();
+        let bytes: Vec<u8> = pixels.iter().map(|&p| p as u8).collect();
         let frames = Tensor::from_vec(pixels, (2, 4 * 44 * 52), &Device::Cpu).unwrap();
         let out = cnn.apply(&frames, false).unwrap();
+        // The same frames as bytes (how the rollout buffer hands them on) give the same outputs.
+        let from_bytes = cnn.apply(&crate::nn::pixel_batch(&bytes, 4 * 44 * 52).unwrap(), true);
+        assert_eq!(from_bytes.unwrap().to_vec2::<f32>().unwrap(), out.to_vec2::<f32>().unwrap());
 
         let mut y = (frames.reshape((2, 4, 44, 52)).unwrap() / 255.0).unwrap();
         for conv in &cnn.convs {
