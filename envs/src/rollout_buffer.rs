@@ -205,6 +205,7 @@ impl Minibatch {
     }
 
     /// The observations as one row each: a u8 tensor of pixels for image envs, else f32 values.
+    #[cfg(feature = "nn")]
     pub fn observation_batch(&self, obs_dim: usize) -> candle_core::Result<candle_core::Tensor> {
         match self.pixels.is_empty() {
             true => crate::nn::batch(&self.observations, obs_dim),
@@ -311,16 +312,23 @@ mod tests {
         buffer.gather([3, 0], None, &mut minibatch);
         assert!(minibatch.observations.is_empty());
         assert_eq!(minibatch.pixels, [193, 224, 255, 0, 31, 62]);
-        let batch = minibatch.observation_batch(obs_dim).unwrap();
-        assert_eq!(batch.dtype(), candle_core::DType::U8);
-        assert_eq!(batch.to_vec2::<u8>().unwrap(), [[193, 224, 255], [0, 31, 62]]);
+        #[cfg(feature = "nn")]
+        {
+            let batch = minibatch.observation_batch(obs_dim).unwrap();
+            assert_eq!(batch.dtype(), candle_core::DType::U8);
+            assert_eq!(batch.to_vec2::<u8>().unwrap(), [[193, 224, 255], [0, 31, 62]]);
+        }
 
         let mut vectors = RolloutBuffer::new(1, 1, 2, 1);
         vectors.push_inputs(&[0.5, 300.0], &[0.0], &[0.0], &[0.0]);
         vectors.push_outcome(&[0.0], &[false], &[false]);
         vectors.gather([0], None, &mut minibatch);
         assert!(minibatch.pixels.is_empty());
-        let batch = minibatch.observation_batch(2).unwrap();
-        assert_eq!(batch.to_vec2::<f32>().unwrap(), [[0.5, 300.0]]);
+        assert_eq!(minibatch.observations, [0.5, 300.0]);
+        #[cfg(feature = "nn")]
+        {
+            let batch = minibatch.observation_batch(2).unwrap();
+            assert_eq!(batch.to_vec2::<f32>().unwrap(), [[0.5, 300.0]]);
+        }
     }
 }
