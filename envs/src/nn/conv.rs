@@ -33,6 +33,9 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor};
 mod channels_last;
 #[cfg(target_arch = "x86_64")]
 mod frames;
+mod stack;
+
+pub use stack::ConvStack;
 
 /// How an image's values are ordered: (channels, height, width), as envs give frames, or (height, width,
 /// channels), as the layers here pass activations on.
