@@ -25,6 +25,9 @@
 //! linear layer after it expects PyTorch's flattened images. A batch's images split into two halves, each
 //! on its own thread when the update has two; the split and the chunks do not depend on the thread count,
 //! so one thread gives the same bits as two.
+//!
+//! [`ConvStack`] chains such layers into one op for training: a few images at a time through every layer,
+//! so that what passes between the layers (outputs forward, input gradients backward) stays in the cache.
 
 use super::{f32_slice, on_two_threads, update_has_two_threads, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor};

@@ -11,7 +11,8 @@
 //! - [`ensemble`]: a whole critic ensemble as one op ([`EnsembleMlp`]), one layer of it ([`EnsembleLinear`]).
 //! - [`activations`]: tanh, exp and ELU with vectorised approximations; LayerNorm + tanh; dropout + LayerNorm.
 //! - [`batch_renorm`]: Batch Renormalization, CrossQ's normalisation layer (running statistics included).
-//! - [`conv`]: a convolution + bias + ReLU as one op on gemm (im2col), channels-last activations.
+//! - [`conv`]: a convolution + bias + ReLU as one op (AVX-512 kernels, or im2col and gemm), channels-last
+//!   activations; [`conv::ConvStack`], a torso's convolutions as one op over a few images at a time.
 //! - [`cnn`]: the Nature-DQN convolutional torso for Atari frames, made of those convolutions.
 //! - [`columns`]: the observation values a network takes (asymmetric actor-critics).
 //! - [`optimizer`]: [`Adam`] (optionally behind global-norm clipping), [`polyak_update`], [`copy_vars`].
