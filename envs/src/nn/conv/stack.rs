@@ -5,10 +5,12 @@
 //! As separate ops each layer wrote its whole batch's output before the next layer read it back, and on the
 //! way back each input gradient went through memory three more times: zero-filled, accumulated by the
 //! kernels, and added onto zeros by candle's backward pass, then masked by the ReLU into a fourth buffer.
-//! A minibatch step moved ~0.9 GB that way on two cores that share one memory system (BENCHMARKS.md, "Atari
-//! PPO training speed", run 20). Here the outputs of every layer but the last are still written once, as the
-//! backward pass needs them, but the input gradients live only in per-chunk buffers of a few hundred
-//! kilobytes. The same kernels as [`ConvRelu`]'s, over the same images in the same order: the same bits.
+//! A minibatch step moved ~0.9 GB that way on two cores that share one memory system (BENCHMARKS.md,
+//! "Atari PPO training speed", runs 15-16). Here the outputs of every layer but the last are still written
+//! once, as the backward pass needs them, but the input gradients live only in per-chunk buffers of a few
+//! hundred kilobytes. The same kernels as [`ConvRelu`]'s over the same images: the same values as the
+//! separate ops to rounding (the in-place input gradient groups output positions by chunk, which orders a
+//! few sums differently), and the same bits on one thread as on two.
 
 use super::{as_floats, both, halves, pixel_group, transposed, ConvRelu, ImageLayout, Images};
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Storage, Tensor};
