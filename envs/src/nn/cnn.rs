@@ -91,7 +91,7 @@ impl NatureCnn {
     /// Rows of flat frames to the hidden layer's 512 ReLU features, the input of the output layer (and of
     /// any other head on the same torso). In the graph, the convolutions are one op ([`ConvStack`]: a few
     /// images at a time through all three, so the gradients between them stay in the cache; BENCHMARKS.md,
-    /// "Atari PPO training speed", runs 20-22); frozen (acting, evaluation) they are one op each, which
+    /// "Atari PPO training speed", runs 20-23); frozen (acting, evaluation) they are one op each, which
     /// computes the same outputs without concatenating the weights first.
     pub fn features(&self, x: &Tensor, frozen: bool) -> candle_core::Result<Tensor> {
         let mut layers = Vec::new();
