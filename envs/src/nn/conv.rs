@@ -342,6 +342,36 @@ impl ConvRelu {
         rows
     }
 
+    /// The weights the forward pass multiplies by: [`Self::weight_matrix`], times the input scale when the
+    /// patches are read in place (gemm applies the scale itself).
+    fn forward_weights(&self, w: &[f32]) -> Vec<f32> {
+        let mut matrix = self.weight_matrix(w);
+        if self.reads_patches_in_place() {
+            matrix.iter_mut().for_each(|v| *v *= self.input_scale);
+        }
+        matrix
+    }
+
+    /// The weight rows the in-place input gradient reads (it reads the weights by rows, not transposed),
+    /// where this layer computes its input gradient on those kernels.
+    fn input_gradient_rows(&self, w: &[f32], input_gradient: bool) -> Option<Vec<f32>> {
+        (input_gradient
+            && self.reads_patches_in_place()
+            && self.input_layout == ImageLayout::ChannelsLast)
+            .then(|| self.weight_rows(w))
+    }
+
+    /// The output gradient `dy` through the ReLU (zero where the output `y` is), channels-last.
+    fn masked_output_gradient(&self, y: &[f32], dy: &[f32]) -> Vec<f32> {
+        let dz: Vec<f32> = y.iter().zip(dy).map(|(&y, &g)| relu_gradient(y, g)).collect();
+        match self.output_layout {
+            ImageLayout::ChannelsLast => dz,
+            ImageLayout::ChannelsFirst => {
+                transposed(&dz, self.shape.filters, self.shape.positions())
+            }
+        }
+    }
+
     /// The forward pass of whole images into their output rows, chunk by chunk. `weights` is the
     /// transposed matrix of [`Self::weight_matrix`], times the input scale when the patches are read in
     /// place.
@@ -532,6 +562,31 @@ fn images_of<'a>(op: &str, x: &'a CpuStorage, layout: &Layout) -> candle_core::R
     }
 }
 
+/// Runs `f` on a tensor's contiguous images ([`images_of`]), borrowed in place (copied only if not
+/// contiguous).
+fn with_images<R>(
+    op: &str,
+    tensor: &Tensor,
+    f: impl FnOnce(Images<'_>) -> candle_core::Result<R>,
+) -> candle_core::Result<R> {
+    let tensor = tensor.contiguous()?;
+    let (storage, layout) = tensor.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(cpu) => f(images_of(op, cpu, layout)?),
+        _ => candle_core::bail!("{op} runs on the CPU only"),
+    }
+}
+
+/// The gradient of a ReLU's input: the output's gradient `g` where the output `y` is positive, else 0.
+#[inline(always)]
+fn relu_gradient(y: f32, g: f32) -> f32 {
+    if y > 0.0 {
+        g
+    } else {
+        0.0
+    }
+}
+
 /// Where a batch of `images` images splits into the two halves that may run on two threads.
 fn halves(images: usize) -> usize {
     images.div_ceil(2)
@@ -560,10 +615,7 @@ impl ConvRelu {
     ) -> Vec<f32> {
         let (input_len, output_len) = (self.shape.input_len(), self.shape.output_len());
         let images = x.len() / input_len;
-        let mut weights = self.weight_matrix(weight);
-        if self.reads_patches_in_place() {
-            weights.iter_mut().for_each(|w| *w *= self.input_scale);
-        }
+        let weights = self.forward_weights(weight);
         let mut y = vec![0.0; images * self.shape.output_len()];
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
@@ -597,11 +649,7 @@ impl ConvRelu {
         let input_gradient = input_gradient && matches!(x, Images::Floats(_));
         let filters = self.shape.filters;
         let weights = self.weight_matrix(weight);
-        let mut dz: Vec<f32> =
-            y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
-        if self.output_layout == ImageLayout::ChannelsFirst {
-            dz = transposed(&dz, filters, self.shape.positions());
-        }
+        let dz = self.masked_output_gradient(y, dy);
         let mut dx = input_gradient.then(|| vec![0.0; x.len()]);
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * self.shape.input_len());
@@ -613,11 +661,7 @@ impl ConvRelu {
             }
             None => (None, None),
         };
-        // The in-place input gradient reads the weights by rows, not transposed.
-        let weight_rows = (input_gradient
-            && self.reads_patches_in_place()
-            && self.input_layout == ImageLayout::ChannelsLast)
-            .then(|| self.weight_rows(weight));
+        let weight_rows = self.input_gradient_rows(weight, input_gradient);
         let weights = (weights.as_slice(), weight_rows.as_deref());
         let half = |x: Images<'_>, dz: &[f32], mut dx: Option<&mut [f32]>| {
             let (mut dw, mut db) = (vec![0.0; weights.0.len()], vec![0.0; filters]);
@@ -690,13 +734,7 @@ impl CustomOp3 for ConvRelu {
         if !x_track && !w_track {
             return Ok((None, None, None));
         }
-        let x = x.contiguous()?;
-        let (x_storage, x_layout) = x.storage_and_layout();
-        let Storage::Cpu(x_storage) = &*x_storage else {
-            candle_core::bail!("{op} runs on the CPU only")
-        };
-        let x_data = images_of(op, x_storage, x_layout)?;
-        let (dx, dw, db) = {
+        let (dx, dw, db) = with_images(op, x, |x_data| {
             with_f32(op, w, |w_data| {
                 with_f32(op, y, |y_data| {
                     with_f32(op, dy, |dy_data| {
@@ -708,7 +746,7 @@ impl CustomOp3 for ConvRelu {
                     })
                 })
             })
-        }?;
+        })?;
         let dx = dx.map(|dx| Tensor::from_vec(dx, x.shape(), x.device())).transpose()?;
         let (dw, db) = match w_track {
             true => (
@@ -734,6 +772,12 @@ mod tests {
             .map(|(i, v)| v + (i as f32 * phase).sin() * scale)
             .collect();
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// A layer's weights as a variable, in PyTorch's (filters, channels, kernel, kernel) layout.
+    fn filter_weights(s: &ConvShape) -> Var {
+        let shape = [s.filters, s.channels, s.kernel, s.kernel];
+        Var::from_tensor(&tensor(s.filters * s.patch_len(), 0.05, 1.3, &shape)).unwrap()
     }
 
     /// Shapes with odd sizes, a stride that skips pixels, more than one chunk and unequal halves.
@@ -794,13 +838,7 @@ mod tests {
             let x_nchw =
                 Var::from_tensor(&tensor(images * c * h * w, 0.11, 0.7, &[images, c, h, w]))
                     .unwrap();
-            let weight = Var::from_tensor(&tensor(
-                s.filters * s.patch_len(),
-                0.05,
-                1.3,
-                &[s.filters, c, s.kernel, s.kernel],
-            ))
-            .unwrap();
+            let weight = filter_weights(&s);
             let bias =
                 Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
             let expected = reference(&x_nchw, &weight, &bias, &s, 0.5);
@@ -867,13 +905,7 @@ mod tests {
     fn conv_relu_computes_only_tracked_gradients() {
         let (s, images) = cases()[1];
         let x = tensor(images * s.input_len(), 3.0, 0.3, &[images, s.input_len()]).abs().unwrap();
-        let weight = Var::from_tensor(&tensor(
-            s.filters * s.patch_len(),
-            0.05,
-            1.3,
-            &[s.filters, s.channels, s.kernel, s.kernel],
-        ))
-        .unwrap();
+        let weight = filter_weights(&s);
         let bias = Var::from_tensor(
             &Tensor::zeros((1, s.filters, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap(),
         )
@@ -905,13 +937,7 @@ mod tests {
             let (c, h, w) = (s.channels, s.height, s.width);
             let x =
                 tensor(images * s.input_len(), 3.0, 0.3, &[images, s.input_len()]).abs().unwrap();
-            let weight = Var::from_tensor(&tensor(
-                s.filters * s.patch_len(),
-                0.05,
-                1.3,
-                &[s.filters, c, s.kernel, s.kernel],
-            ))
-            .unwrap();
+            let weight = filter_weights(&s);
             let bias =
                 Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
             let x_nchw = x.reshape((images, c, h, w)).unwrap();
@@ -975,13 +1001,7 @@ mod tests {
                 (0..images * s.input_len()).map(|i| (i * 37 % 256) as u8).collect();
             let floats: Vec<f32> = pixels.iter().map(|&p| f32::from(p)).collect();
             let device = &Device::Cpu;
-            let weight = Var::from_tensor(&tensor(
-                s.filters * s.patch_len(),
-                0.05,
-                1.3,
-                &[s.filters, s.channels, s.kernel, s.kernel],
-            ))
-            .unwrap();
+            let weight = filter_weights(&s);
             let bias =
                 Var::from_tensor(&tensor(s.filters, 0.02, 0.9, &[1, s.filters, 1, 1])).unwrap();
             let op = ConvRelu {

@@ -12,8 +12,11 @@
 //! separate ops to rounding (the in-place input gradient groups output positions by chunk, which orders a
 //! few sums differently), and the same bits on one thread as on two.
 
-use super::{as_floats, both, halves, pixel_group, transposed, ConvRelu, ImageLayout, Images};
-use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Storage, Tensor};
+use super::{
+    as_floats, both, halves, pixel_group, relu_gradient, transposed, with_images, ConvRelu,
+    ImageLayout, Images,
+};
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use std::sync::Mutex;
 
 /// Values (inputs and outputs of the layers) a chunk's images keep in the cache at once: 512 KB, half of a
@@ -71,11 +74,7 @@ impl ConvStack {
             .iter()
             .zip(&offsets)
             .map(|(layer, &(w, b))| {
-                let mut matrix = layer.weight_matrix(&params[w..b]);
-                if layer.reads_patches_in_place() {
-                    matrix.iter_mut().for_each(|v| *v *= layer.input_scale);
-                }
-                (matrix, &params[b..b + layer.shape.filters])
+                (layer.forward_weights(&params[w..b]), &params[b..b + layer.shape.filters])
             })
             .collect();
         let mut outputs: Vec<Vec<f32>> =
@@ -139,18 +138,11 @@ impl ConvStack {
             .zip(&offsets)
             .enumerate()
             .map(|(index, (layer, &(w, b)))| {
-                let rows = (index > 0
-                    && layer.reads_patches_in_place()
-                    && layer.input_layout == ImageLayout::ChannelsLast)
-                    .then(|| layer.weight_rows(&params[w..b]));
+                let rows = layer.input_gradient_rows(&params[w..b], index > 0);
                 (layer.weight_matrix(&params[w..b]), rows)
             })
             .collect();
-        let mut dz_last: Vec<f32> =
-            y.iter().zip(dy).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
-        if last.output_layout == ImageLayout::ChannelsFirst {
-            dz_last = transposed(&dz_last, last.shape.filters, last.shape.positions());
-        }
+        let dz_last = last.masked_output_gradient(y, dy);
         let split = halves(images);
         let (x_first, x_second) = x.split_at(split * first.shape.input_len());
         let (dz_first, dz_second) = dz_last.split_at(split * last.shape.output_len());
@@ -201,7 +193,7 @@ impl ConvStack {
                     for (g, (&y, &d)) in
                         dz[..count * input_len].iter_mut().zip(input.iter().zip(dx.iter()))
                     {
-                        *g = if y > 0.0 { d } else { 0.0 };
+                        *g = relu_gradient(y, d);
                     }
                 }
             }
@@ -309,20 +301,16 @@ impl CustomOp2 for ConvStack {
                 "{op}: a backward pass without its forward pass's outputs (built frozen?)"
             );
         }
-        let x = x.contiguous()?;
-        let (x_storage, x_layout) = x.storage_and_layout();
-        let Storage::Cpu(x_storage) = &*x_storage else {
-            candle_core::bail!("{op} runs on the CPU only")
-        };
-        let x_data = super::images_of(op, x_storage, x_layout)?;
-        let gradient = super::with_f32(op, params, |params_data| {
-            super::with_f32(op, y, |y_data| {
-                super::with_f32(op, dy, |dy_data| {
-                    Ok(self.backward(
-                        (x_data, params_data, y_data, dy_data),
-                        &kept,
-                        super::update_has_two_threads(),
-                    ))
+        let gradient = with_images(op, x, |x_data| {
+            super::with_f32(op, params, |params_data| {
+                super::with_f32(op, y, |y_data| {
+                    super::with_f32(op, dy, |dy_data| {
+                        Ok(self.backward(
+                            (x_data, params_data, y_data, dy_data),
+                            &kept,
+                            super::update_has_two_threads(),
+                        ))
+                    })
                 })
             })
         })?;
